@@ -1,0 +1,180 @@
+"""Stage 01 - expert demonstrations for the grasp-and-lift benchmark (paper Sec. V "Demonstrations").
+
+The paper collects 60 spacemouse demonstrations per training object. Here a privileged scripted
+expert (common.ScriptedExpert) grasps each object by its handle: the object's yaw is drawn
+uniformly over 360 deg, the expert plans a handle grasp for that yaw from the object's geometry,
+and only successful episodes are kept (so demos concentrate on the yaws a fixed-yaw gripper can
+grasp; DESIGN.md). Each episode records the camera image, the proprioception and the action.
+
+    python 01_collect_demos.py --preset tiny                  # CI smoke run: 2 objects x 2 demos
+    python 01_collect_demos.py --preset paper                 # 6 training objects x 60 demos
+    python 01_collect_demos.py --objects "Mug D" Pan --demos 10
+    python 01_collect_demos.py --ceiling --objects "Mug A" Pan  # expert success over 50 even yaws
+
+Writes demos/<folder>.npz:
+    images        uint8   T x H x W x 3   camera frames, upright
+    proprio       float32 T x 9           eef pos (3), eef quat (4), gripper qpos (2)
+    actions       float32 T x 4           OSC_POSITION (dx, dy, dz, grip) in [-1, 1]
+    episode_starts int64  E + 1           frame offsets: episode e is [starts[e], starts[e+1])
+    yaw, xy, grasp_point, grasp_level     per episode: placement and the expert's grasp
+    seed, image_size, camera, object, control_hz
+and demos/<folder>_contact.png, a contact sheet of demo frames. --ceiling writes
+results/expert_ceiling.json instead: the benchmark's ceiling, printed beside every result.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import common as C
+
+
+def parse_args():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=sorted(C.PRESETS), default="cpu", help="named size of the run")
+    p.add_argument("--objects", nargs="+", help="paper names (\"Mug D\") or GSO folder names; default: the preset's")
+    p.add_argument("--demos", type=int, help="successful demonstrations per object; default: the preset's")
+    p.add_argument("--image-size", type=int, help="square camera resolution in pixels; default: the preset's")
+    p.add_argument("--out", type=Path, default=Path("demos"), help="output folder for <object>.npz")
+    p.add_argument("--seed", type=int, default=0, help="seed of yaws, placements and expert noise")
+    p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists")
+    p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
+    p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
+    p.add_argument("--results", type=Path, default=Path("results"), help="where --ceiling writes its JSON")
+    return p.parse_args()
+
+
+def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar):
+    """Run expert episodes on one object until n_demos succeed; return arrays for the .npz."""
+    rng = np.random.default_rng(seed)
+    env = C.make_env(name, image_size=image_size, render=True, seed=seed)
+    expert = C.ScriptedExpert(env, rng, noise=True, tries=3)
+    images, proprio, actions, starts = [], [], [], [0]
+    episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": []}
+    attempts, render_s, t0 = 0, 0.0, time.time()
+    while len(starts) - 1 < n_demos and attempts < max_attempts:
+        attempts += 1
+        yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
+        xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
+        grasp = expert.plan(yaw, xy)                             # rehearsal, camera off
+        if grasp is None:
+            continue
+        obs = env.reset()                                        # replay with the camera on
+        expert.start(grasp, expert.jitter_used, expert.hover_used)
+        ep_img, ep_pro, ep_act = [], [], []
+        for _ in range(C.HORIZON):
+            action = expert.act(obs)
+            ep_img.append(C.image_from_obs(obs))
+            ep_pro.append(C.proprio_from_obs(obs))
+            ep_act.append(action)
+            obs, _, _, _ = env.step(action)
+            if env._check_success():
+                break
+        if not env._check_success():                             # keep successful episodes only
+            continue
+        images += ep_img
+        proprio += ep_pro
+        actions += ep_act
+        starts.append(len(images))
+        for k, v in zip(episodes, (yaw, xy, grasp.point, grasp.level)):
+            episodes[k].append(v)
+        bar.update(1)
+        bar.set_postfix(attempts=attempts, frames=len(images))
+    render_s = time_one_render(env, image_size)
+    env.close()
+    stats = dict(attempts=attempts, successes=len(starts) - 1, frames=len(images), seconds=time.time() - t0,
+                 render_ms=1000 * render_s)
+    if stats["successes"] == 0:
+        raise C.DVKError(f"the expert lifted {name!r} in none of {attempts} attempts; nothing was written")
+    arrays = dict(
+        images=np.stack(images).astype(np.uint8), proprio=np.stack(proprio), actions=np.stack(actions),
+        episode_starts=np.asarray(starts, dtype=np.int64),
+        yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
+        grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
+        seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
+        control_hz=np.int64(C.CONTROL_HZ), camera=np.str_(json.dumps(C.camera_spec())))
+    return arrays, stats
+
+
+def time_one_render(env, image_size: int, repeats: int = 10) -> float:
+    """Seconds for one camera render at this resolution: the floor of a recorded frame's cost."""
+    env.sim.render(camera_name=C.CAMERA_NAME, width=image_size, height=image_size)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        env.sim.render(camera_name=C.CAMERA_NAME, width=image_size, height=image_size)
+    return (time.perf_counter() - t) / repeats
+
+
+def contact_sheet(arrays: dict, path: Path, episodes: int = 4, per_episode: int = 6) -> None:
+    """A grid of frames (rows: episodes, columns: evenly spaced steps) so a person sees the camera."""
+    from PIL import Image
+
+    starts = arrays["episode_starts"]
+    rows = []
+    for e in range(min(episodes, len(starts) - 1)):
+        idx = np.linspace(starts[e], starts[e + 1] - 1, per_episode).astype(int)
+        rows.append(np.concatenate([arrays["images"][i] for i in idx], axis=1))
+    fd_img = Image.fromarray(np.concatenate(rows, axis=0))
+    tmp = path.with_suffix(".tmp.png")
+    fd_img.save(tmp)
+    tmp.replace(path)
+
+
+def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int) -> None:
+    """Expert success over n_yaws evenly spaced yaws per object (no noise): the best a policy
+    trained on these demos can expect; 05_evaluate.py prints it beside every result."""
+    path = out_dir / "expert_ceiling.json"
+    table = json.loads(path.read_text()) if path.exists() else {}
+    for name in names:
+        env = C.make_env(name, render=False, seed=seed)
+        expert = C.ScriptedExpert(env, np.random.default_rng(seed), noise=False, tries=6)
+        yaws = np.arange(n_yaws) * 360.0 / n_yaws
+        t0 = time.time()
+        success = [expert.plan(np.radians(y)) is not None for y in C.progress(yaws, desc=C.display_name(env.geometry.folder))]
+        env.close()
+        table[env.geometry.folder] = dict(name=C.display_name(env.geometry.folder), yaws_deg=yaws.tolist(),
+                                          success=[bool(s) for s in success], rate=float(np.mean(success)),
+                                          failed_yaws_deg=[float(y) for y, s in zip(yaws, success) if not s])
+        print(f"{C.display_name(env.geometry.folder):>12}: expert lifts it at {np.mean(success):.0%} of {n_yaws} yaws "
+              f"({time.time() - t0:.0f} s); fails at {table[env.geometry.folder]['failed_yaws_deg']}")
+        C.save_json_atomic(path, table)          # after each object: an interrupted sweep keeps the rest
+    print(f"wrote {path}")
+
+
+def main():
+    args = parse_args()
+    preset = C.PRESETS[args.preset]
+    names = args.objects or preset["objects"]
+    folders = [C.resolve_object(n).name for n in names]         # unknown names fail here, before any work
+    if args.ceiling:
+        C.ensure_writable_dir(args.results)
+        measure_ceiling(names, args.ceiling_yaws, args.results, args.seed)
+        return
+    out = C.ensure_writable_dir(args.out)
+    n_demos = args.demos or preset["demos"]
+    image_size = args.image_size or preset["image_size"]
+    C.seed_everything(args.seed)
+    summary = []
+    for i, (name, folder) in enumerate(zip(names, folders)):
+        path = out / f"{folder}.npz"
+        if path.exists() and not args.force:
+            print(f"{path} exists, skipping {name!r} (pass --force to recollect)")
+            continue
+        with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
+            arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
+                                           args.seed + 1000 * i, bar)
+        C.save_npz_atomic(path, **arrays)
+        contact_sheet(arrays, out / f"{folder}_contact.png")
+        summary.append((C.display_name(folder), stats))
+    for name, s in summary:
+        print(f"{name:>12}: {s['attempts']} attempts, {s['successes']} successes, {s['frames']} frames, "
+              f"{s['seconds']:.0f} s ({1000 * s['seconds'] / max(s['frames'], 1):.0f} ms/frame; "
+              f"one {image_size}px render {s['render_ms']:.0f} ms)")
+
+
+if __name__ == "__main__":
+    C.run_main(main)
