@@ -150,6 +150,7 @@ PAPER_OBJECTS: dict[str, str | None] = {
     "Hammer": "Cole_Hardware_Hammer_Black",
     "Spatula": "OXO_Cookie_Spatula",
     "Magnifying Glass": "Magnifying_Glassassrt",
+    "Hair Straightener": "Remington_1_12_inch_Hair_Straightener",
     "Spoonrest": "Threshold_Porcelain_Spoon_Rest_White",
     "DustPan": "Ocedar_Snap_On_Dust_Pan_And_Brush_1_ct",
     "Basket": "Spritz_Easter_Basket_Plastic_Teal",
@@ -395,6 +396,7 @@ TABLE_TOP_Z = 0.8            # robosuite TableArena offset: the table surface he
 LIFT_SUCCESS_M = 0.10        # success: object raised >= 10 cm above where it rested
 HORIZON = 200                # steps (10 s); scripted successes take ~100 (DESIGN.md)
 CAMERA_NAME = "dvk_cam"
+START_EEF = (-0.20, 0.0, 1.13)  # gripper start: behind the object and above the tallest one
 # Looks at a point 12 cm above the table centre from the front-right, slightly wide, so the whole
 # episode (approach from above, object lifted 15 cm) stays in view with little background.
 CAMERA_POS = (0.42, 0.14, 1.18)
@@ -463,6 +465,35 @@ def _grasp_lift_env_class():
             self.next_yaw, self.next_xy = 0.0, np.zeros(2)
             self.geometry = None
             super().__init__(**kwargs)
+            self._raise_start_pose()
+
+        def _raise_start_pose(self):
+            """Start with the gripper above and behind the object: robosuite's default pose puts
+            the fingers at z=1.01, into the top of tall objects (pitcher, coffee maker). Solved
+            once by damped least squares on the arm joints, keeping the hand's orientation."""
+            import mujoco
+
+            robot = self.robots[0]
+            m, d = self.sim.model._model, mujoco.MjData(self.sim.model._model)
+            d.qpos[:] = self.sim.data.qpos
+            qidx = np.asarray(robot._ref_joint_pos_indexes)
+            didx = np.asarray(robot._ref_joint_vel_indexes)
+            site = robot.eef_site_id["right"]
+            mujoco.mj_forward(m, d)
+            goal_pos, goal_rot = np.asarray(START_EEF), d.site_xmat[site].reshape(3, 3).copy()
+            jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            for _ in range(200):
+                mujoco.mj_forward(m, d)
+                err_p = goal_pos - d.site_xpos[site]
+                R = d.site_xmat[site].reshape(3, 3)
+                err_r = 0.5 * sum(np.cross(R[:, i], goal_rot[:, i]) for i in range(3))
+                if np.linalg.norm(err_p) < 1e-4 and np.linalg.norm(err_r) < 1e-3:
+                    break
+                mujoco.mj_jacSite(m, d, jacp, jacr, site)
+                J = np.vstack([jacp[:, didx], jacr[:, didx]])
+                e = np.concatenate([err_p, err_r])
+                d.qpos[qidx] += J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e)
+            robot.init_qpos = d.qpos[qidx].copy()
 
         def set_next_placement(self, yaw: float, xy=(0.0, 0.0)):
             self.next_yaw, self.next_xy = float(yaw), np.asarray(xy, dtype=float)

@@ -1,0 +1,74 @@
+"""Every object folder in $DVK_ASSETS builds into the benchmark scene, rests on the table and
+renders a non-blank image; the object table and splits match the paper (Sec. V)."""
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import common as C
+
+FOLDERS = sorted(p.name for p in Path(os.environ["DVK_ASSETS"]).iterdir() if (p / "model.obj").exists())
+
+
+def test_paper_tables():
+    assert len(C.PAPER_OBJECTS) == 24                        # 24 GSO objects (Sec. V)
+    assert len(C.INTER_TEST) == 21 and set(C.INTER_TRAIN) == {"Mug D", "Pan", "Screwdriver"}
+    assert len(C.INTRA_FOLDS) == 4
+    for fold in C.INTRA_FOLDS:
+        assert len(fold["train"]) == 3 and len(fold["test"]) == 1 and fold["test"][0] not in fold["train"]
+    assert set(C.GRASP_HANDLES) == {C.folder_name(n) for n in C.TRAINING_OBJECTS}
+
+
+def test_mirror_is_not_empty():
+    assert len(FOLDERS) >= 18, f"expected the 18-object mirror under DVK_ASSETS, found {len(FOLDERS)}"
+
+
+@pytest.mark.parametrize("folder", FOLDERS)
+def test_object_builds_rests_and_renders(folder):
+    env = C.make_env(folder, image_size=64, render=True)
+    env.set_next_placement(yaw=0.7)
+    obs = env.reset()
+    start, _ = env.object_pose()
+    for _ in range(30):                                      # 1.5 s of doing nothing
+        obs, _, _, _ = env.step(np.zeros(4))
+    end, quat = env.object_pose()
+    image = C.image_from_obs(obs)
+    lifted = env._check_success()
+    env.close()
+    h = env.geometry.extents[2]
+    # rests: it settles by millimetres, neither falling through the table nor flying off
+    assert abs(end[2] - start[2]) < 0.01, f"object moved {end[2] - start[2]:+.3f} m vertically"
+    assert np.linalg.norm(end[:2] - start[:2]) < 0.01
+    assert end[2] - h / 2 > C.TABLE_TOP_Z - 0.01
+    assert not lifted
+    # renders: a real image with structure, not a constant frame
+    assert image.shape == (64, 64, 3) and image.dtype == np.uint8
+    assert image.std() > 10 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+
+
+def test_recentred_mass_and_pieces():
+    geom = C.load_geometry("Pan")
+    assert np.allclose(geom.extents, [0.356, 0.204, 0.055], atol=0.005)    # SOURCES.md geometry table
+    xml = C.object_mjcf(geom)
+    masses = [float(tok.split('"')[1]) for tok in xml.split() if tok.startswith('mass="')]
+    assert len(masses) == len(geom.hulls) and abs(sum(masses) - C.OBJECT_MASS) < 1e-4
+
+
+def test_any_gso_folder_name_works_and_unknown_names_fail_clearly():
+    path = C.resolve_object("Threshold_Porcelain_Teapot_White")      # not one of the paper names
+    assert path.name == "Threshold_Porcelain_Teapot_White"
+    with pytest.raises(C.DVKError, match="did you mean 'Mug A'"):
+        C.resolve_object("Mug Z")
+    with pytest.raises(C.DVKError, match="no identified GSO folder"):
+        C.resolve_object("Kidcup")
+
+
+def test_image_is_flipped_upright():
+    env = C.make_env("Mug D", image_size=64, render=True)
+    env.set_next_placement(0.0)
+    obs = env.reset()
+    image = C.image_from_obs(obs).astype(float)
+    env.close()
+    # the white table fills the bottom rows, the darker robot/background the top rows
+    assert image[-8:].mean() > image[:8].mean() + 20
