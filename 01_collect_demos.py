@@ -60,11 +60,11 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
         xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
-        grasp = expert.plan(yaw, xy)                             # rehearsal, camera off
-        if grasp is None:
+        plan = expert.plan(yaw, xy)                              # rehearsal, camera off
+        if plan is None:
             continue
         obs = env.reset()                                        # replay with the camera on
-        expert.start(grasp, expert.jitter_used, expert.hover_used)
+        expert.start(plan)
         ep_img, ep_pro, ep_act = [], [], []
         for _ in range(C.HORIZON):
             action = expert.act(obs)
@@ -80,7 +80,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         proprio += ep_pro
         actions += ep_act
         starts.append(len(images))
-        for k, v in zip(episodes, (yaw, xy, grasp.point, grasp.level)):
+        for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level)):
             episodes[k].append(v)
         bar.update(1)
         bar.set_postfix(attempts=attempts, frames=len(images))

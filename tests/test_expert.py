@@ -30,9 +30,9 @@ def test_expert_lifts_across_axis_and_meets_sweep_floor(expert):
 
 def test_replayed_episode_lifts_with_camera(expert):
     """plan() rehearses with the camera off; the replay with the camera on must lift too."""
-    grasp = expert.plan(0.0)
+    plan = expert.plan(0.0)
     obs = expert.env.reset()
-    expert.start(grasp, expert.jitter_used, expert.hover_used)
+    expert.start(plan)
     z0 = expert.env.object_pose()[0][2]
     for _ in range(C.HORIZON):
         obs, _, _, _ = expert.env.step(expert.act(obs))
