@@ -60,22 +60,21 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
         xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
-        plan = expert.plan(yaw, xy)                              # rehearsal, camera off
-        if plan is None:
-            continue
-        obs = env.reset()                                        # replay with the camera on
-        expert.start(plan)
         ep_img, ep_pro, ep_act = [], [], []
-        for _ in range(C.HORIZON):
-            action = expert.act(obs)
+
+        def record(obs, action):
             ep_img.append(C.image_from_obs(obs))
             ep_pro.append(C.proprio_from_obs(obs))
             ep_act.append(action)
-            obs, _, _, _ = env.step(action)
-            if env._check_success():
-                break
-        if not env._check_success():                             # keep successful episodes only
+
+        plan, recorded = expert.plan(yaw, xy, live=record)        # first try live, then rehearsals
+        if plan is None:
             continue
+        if not recorded:                                         # a rehearsal lifted it: replay on camera
+            for frames in (ep_img, ep_pro, ep_act):
+                frames.clear()
+            if not expert.run(env.reset(), plan, live=record):
+                continue
         images += ep_img
         proprio += ep_pro
         actions += ep_act
@@ -134,7 +133,7 @@ def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int) -> 
         expert = C.ScriptedExpert(env, np.random.default_rng(seed), noise=False, tries=6)
         yaws = np.arange(n_yaws) * 360.0 / n_yaws
         t0 = time.time()
-        success = [expert.plan(np.radians(y)) is not None for y in C.progress(yaws, desc=C.display_name(env.geometry.folder))]
+        success = [expert.plan(np.radians(y))[0] is not None for y in C.progress(yaws, desc=C.display_name(env.geometry.folder))]
         env.close()
         table[env.geometry.folder] = dict(name=C.display_name(env.geometry.folder), yaws_deg=yaws.tolist(),
                                           success=[bool(s) for s in success], rate=float(np.mean(success)),

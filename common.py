@@ -745,29 +745,43 @@ class ScriptedExpert:
         self.handle = GRASP_HANDLES[geom.folder]
         self.solid = voxelize(geom)
 
-    def plan(self, yaw: float, xy=(0.0, 0.0)) -> Plan | None:
-        """Reset the env to (yaw, xy) and return a plan that lifted the object in rehearsal
-        (the env is left ready to replay it with env.reset()), or None if none did."""
+    def plan(self, yaw: float, xy=(0.0, 0.0), live=None) -> tuple[Plan | None, bool]:
+        """Try the best distinct grasps at (yaw, xy) until one lifts the object. Returns the plan
+        (None if none lifted it) and whether it ran live: with live=callback the first try runs
+        with the camera on and calls live(obs, action) at every step (a first try usually
+        succeeds, so its frames need no replay); later tries are rehearsals with the camera off,
+        after which the env is left ready to replay the plan with env.reset()."""
+        if live is not None and not self.env.use_camera_obs:
+            raise DVKError("a live expert episode needs an environment made with render=True")
         grasps = self.distinct(grasp_candidates(self.solid, self.handle, yaw))
         jitter = self.rng.uniform(-0.002, 0.002, 3) * [1, 1, 0.5] if self.noise else np.zeros(3)
         hover = 0.10 + (self.rng.uniform(0.0, 0.03) if self.noise else 0.0)
         n = min(self.tries, len(grasps))
         first = int(self.rng.integers(min(3, n))) if self.noise and n else 0
-        set_camera(self.env, False)
-        try:
-            for k in range(n):
-                plan = Plan((first + k) % n, jitter, hover)
-                self.env.set_next_placement(yaw, xy)
-                obs = self.env.reset()
-                self.start(plan)
-                for _ in range(HORIZON):
-                    obs, _, _, _ = self.env.step(self.act(obs))
-                    if self.env._check_success():
-                        self.env.set_next_placement(yaw, xy)
-                        return plan
-        finally:
+        for k in range(n):
+            plan, on_camera = Plan((first + k) % n, jitter, hover), live is not None and k == 0
+            set_camera(self.env, on_camera)
+            self.env.set_next_placement(yaw, xy)
+            lifted = self.run(self.env.reset(), plan, live if on_camera else None)
             set_camera(self.env, True)
-        return None
+            if lifted:
+                return plan, on_camera
+        return None, False
+
+    def run(self, obs: dict, plan: Plan, live=None) -> bool:
+        """One episode from a freshly reset env; stops early once the lift has visibly failed."""
+        self.start(plan)
+        z0 = self.env.object_pose()[0][2]
+        for _ in range(HORIZON):
+            action = self.act(obs)
+            if live is not None:
+                live(obs, action)
+            obs, _, _, _ = self.env.step(action)
+            if self.env._check_success():
+                return True
+            if self.phase == "lift" and self.t_phase > 25 and self.env.object_pose()[0][2] - z0 < 0.02:
+                return False                          # the hand rose ~7 cm without the object
+        return False
 
     @staticmethod
     def distinct(grasps: list[Grasp]) -> list[Grasp]:

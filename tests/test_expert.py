@@ -23,23 +23,27 @@ def expert(request):
 
 def test_expert_lifts_across_axis_and_meets_sweep_floor(expert):
     for yaw in ACROSS_YAWS:
-        assert expert.plan(np.radians(yaw)) is not None, f"expert failed at yaw {yaw} deg"
-    rate = np.mean([expert.plan(np.radians(y)) is not None for y in SWEEP_YAWS])
+        assert expert.plan(np.radians(yaw))[0] is not None, f"expert failed at yaw {yaw} deg"
+    rate = np.mean([expert.plan(np.radians(y))[0] is not None for y in SWEEP_YAWS])
     assert rate >= SWEEP_FLOOR, f"expert lifted it at {rate:.0%} of 12 yaws, floor {SWEEP_FLOOR:.0%}"
 
 
-def test_replayed_episode_lifts_with_camera(expert):
-    """plan() rehearses with the camera off; the replay with the camera on must lift too."""
-    plan = expert.plan(0.0)
-    obs = expert.env.reset()
-    expert.start(plan)
-    z0 = expert.env.object_pose()[0][2]
-    for _ in range(C.HORIZON):
-        obs, _, _, _ = expert.env.step(expert.act(obs))
-        if expert.env._check_success():
-            break
-    assert expert.env._check_success()
-    assert expert.env.object_pose()[0][2] - z0 >= C.LIFT_SUCCESS_M - 0.003
+@pytest.mark.parametrize("name", ["Mug D", "Pan"])
+def test_live_and_replayed_episodes_lift_with_camera(name):
+    """A live first try records one upright frame per step; a plan replayed from a reset lifts
+    the object again (MuJoCo is deterministic, so a rehearsal can be replayed on camera)."""
+    env = C.make_env(name, image_size=64, render=True)
+    expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=True, tries=6)
+    frames = []
+    plan, live = expert.plan(0.0, live=lambda obs, action: frames.append(C.image_from_obs(obs)))
+    assert plan is not None
+    if live:
+        assert len(frames) > 20 and frames[0].shape == (64, 64, 3) and frames[0].std() > 10
+    obs = env.reset()
+    z0 = env.object_pose()[0][2]
+    assert expert.run(obs, plan)
+    assert env.object_pose()[0][2] - z0 >= C.LIFT_SUCCESS_M - 0.003
+    env.close()
 
 
 def test_voxels_and_grasp_candidates_follow_the_geometry():
