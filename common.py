@@ -178,7 +178,9 @@ TRAINING_OBJECTS = MUGS + ["Pan", "Screwdriver"]  # the 6 objects the expert mus
 # Canonical public source of the MuJoCo-ready GSO conversion (kevinzakka/mujoco_scanned_objects).
 
 GSO_RAW = "https://raw.githubusercontent.com/kevinzakka/mujoco_scanned_objects/main/models/{name}/{file}"
-CACHE_DIR = Path(os.environ.get("DVK_CACHE", Path.home() / ".cache" / "dvk"))
+def cache_root() -> Path:
+    """$DVK_CACHE (default ~/.cache/dvk): downloaded objects, generated MJCF, converted weights."""
+    return Path(os.environ.get("DVK_CACHE", Path.home() / ".cache" / "dvk"))
 
 
 def folder_name(name: str) -> str:
@@ -215,7 +217,7 @@ def assets_root() -> Path | None:
 
 def available_folders() -> list[str]:
     found = set()
-    for root in [assets_root(), CACHE_DIR / "gso"]:
+    for root in [assets_root(), cache_root() / "gso"]:
         if root is not None and root.is_dir():
             found |= {p.name for p in root.iterdir() if _is_object_folder(p)}
     return sorted(found)
@@ -259,7 +261,7 @@ def resolve_object(name: str, download: bool = True) -> Path:
     it from the canonical source. An unknown name ends in one line with close matches."""
     folder = folder_name(name)
     root = assets_root()
-    for base in [root, CACHE_DIR / "gso"]:
+    for base in [root, cache_root() / "gso"]:
         if base is not None and _is_object_folder(base / folder):
             return base / folder
     known = sorted(set(PAPER_OBJECTS) | set(available_folders()))
@@ -267,7 +269,7 @@ def resolve_object(name: str, download: bool = True) -> Path:
     hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
     if download and os.environ.get("DVK_OFFLINE") != "1":
         try:
-            return download_object(folder, CACHE_DIR / "gso")
+            return download_object(folder, cache_root() / "gso")
         except DVKError as e:
             raise DVKError(f"object {name!r} not found under DVK_ASSETS={root}{hint}; {e}") from None
     raise DVKError(f"object {name!r} not found under DVK_ASSETS={root}{hint}; "
@@ -381,7 +383,7 @@ def build_object(name: str):
     geom = load_geometry(name)
     xml = object_mjcf(geom)
     key = hashlib.sha1(xml.encode()).hexdigest()[:10]
-    xml_path = ensure_writable_dir(CACHE_DIR / "mjcf") / f"{geom.folder}.{key}.xml"
+    xml_path = ensure_writable_dir(cache_root() / "mjcf") / f"{geom.folder}.{key}.xml"
     if not xml_path.exists():
         fd, tmp = tempfile.mkstemp(dir=xml_path.parent, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
@@ -854,9 +856,7 @@ BACKBONES = ("dinov2_vits14_imgfocus", "dino_vits8", "random")
 
 def cache_dir():
     """Where converted / downloaded weights live: $DVK_CACHE, default ~/.cache/dvk/."""
-    d = os.environ.get("DVK_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "dvk")
-    os.makedirs(d, exist_ok=True)
-    return d
+    return str(ensure_writable_dir(cache_root()))
 
 
 # --- the ViT-S (one class for DINO ViT-S/8 and DINOv2 ViT-S/14) ---------------------------------
