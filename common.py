@@ -378,6 +378,7 @@ def object_mjcf(geom: ObjectGeometry) -> str:
 def build_object(name: str):
     """GSO folder -> robosuite MujocoXMLObject (named 'obj'). The MJCF is written to the cache so
     robosuite can parse it; mesh paths in it are absolute."""
+    _import_robosuite()
     from robosuite.models.objects import MujocoXMLObject
 
     geom = load_geometry(name)
@@ -432,7 +433,14 @@ def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])  # w x y z
 
 
-def _quiet_robosuite():
+def _import_robosuite():
+    """Import robosuite without its import-time warnings (no private macro file, optional robot
+    packages), which would otherwise bury a stage's one-line error; keep its errors only."""
+    logging.disable(logging.WARNING)
+    try:
+        import robosuite  # noqa: F401  (after MUJOCO_GL is set)
+    finally:
+        logging.disable(logging.NOTSET)
     for name in ("robosuite", "robosuite_logs"):
         logging.getLogger(name).setLevel(logging.ERROR)
 
@@ -440,12 +448,10 @@ def _quiet_robosuite():
 def make_env(name: str, image_size: int = 128, render: bool = True, seed: int = 0):
     """The one place an environment is created. render=False skips the camera (the expert's
     success sweep does not need images)."""
-    _quiet_robosuite()
-    import robosuite  # noqa: F401  (after MUJOCO_GL is set)
+    _import_robosuite()
     from robosuite.controllers import load_part_controller_config
     from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
 
-    _quiet_robosuite()
     # OSC_POSITION wraps as a composite config in robosuite 1.5; the part config alone fails.
     part = load_part_controller_config(default_controller="OSC_POSITION")
     controller = refactor_composite_controller_config(part, "Panda", ["right"])
