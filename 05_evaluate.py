@@ -1,0 +1,302 @@
+"""Stage 05 - closed-loop evaluation, the benchmark tables and plots (paper Sec. V "Evaluation", Sec. VI).
+
+For each object, R rollouts with the object's yaw swept evenly over 360 deg (paper: R = 50),
+closed loop: render -> ViT -> keypoints K(I) -> pi(s, K(I)) -> action, until the object is lifted
+10 cm (success) or the horizon ends. E environments run in lockstep, so each control step makes
+ONE batched ViT call for all of them (the ViT dominates the cost). Each seed is a policy trained
+with that seed (paper: 3 seeds); the table gives the per-object mean +- std over seeds, the train
+average and the out-of-distribution average, with the scripted expert's ceiling beside each object
+(results/expert_ceiling.json from `01_collect_demos.py --ceiling`). Presets:
+    paper  R=50, horizon 200, seeds 0 1 2        cpu  R=10, horizon 200, seed 0
+    tiny   R=2, horizon 30, seed 0, test objects Mug A + Kidcup (no GSO folder: listed as missing)
+
+    python 05_evaluate.py --preset tiny --benchmark inter           # after 04 --preset tiny
+    python 05_evaluate.py --preset cpu --benchmark inter            # the 3 training + 21 test objects
+    python 05_evaluate.py --preset paper --benchmark intra          # folds 0..3: runs/intra<k>_s<seed>
+    python 05_evaluate.py --expert --objects "Mug D" --rollouts 50  # the scripted expert through this harness
+    python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
+
+Reads runs/<benchmark>[<fold>]_s<seed>/policy.pt. Writes, after every object (a rerun skips finished
+objects; --force redoes them): results/<benchmark>.json (per object, per seed, per rollout: yaw,
+success, steps, error), results/<benchmark>.md (the table), results/<benchmark>_box.png (Fig. 5)
+and results/<benchmark>/<folder>_rollout.png + .gif (first rollout, keypoints drawn; Fig. 3).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import common as C
+import policy_part as P
+
+EVAL = {"paper": dict(rollouts=50, horizon=C.HORIZON, seeds=[0, 1, 2]),
+        "cpu": dict(rollouts=10, horizon=C.HORIZON, seeds=[0]),
+        "tiny": dict(rollouts=2, horizon=30, seeds=[0])}
+TINY_TEST = ["Mug A", "Kidcup"]
+
+
+def parse_args():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=sorted(EVAL), default="cpu", help="named size (rollouts, horizon, seeds)")
+    p.add_argument("--benchmark", choices=["inter", "intra"], default="inter", help="which split")
+    p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3], help="intra: which folds")
+    p.add_argument("--objects", nargs="+", help="test objects (inter) or, with --expert, the objects to roll out")
+    p.add_argument("--rollouts", type=int, help="R: rollouts per object and seed, yaws evenly over 360 deg")
+    p.add_argument("--horizon", type=int, help="steps per rollout (default: the preset's; the task's is 200)")
+    p.add_argument("--seeds", type=int, nargs="+", help="training seeds to evaluate (one policy each)")
+    p.add_argument("--envs", type=int, default=4, help="E: environments stepped in lockstep (one ViT call per step)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads; 1 is fastest when other jobs share "
+                   "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="folder of runs/<name>/policy.pt")
+    p.add_argument("--references", type=Path, help="check the policies were trained on this references.npz")
+    p.add_argument("--results", type=Path, default=Path("results"), help="output folder")
+    p.add_argument("--ceiling", type=Path, help="expert ceiling JSON; default <results>/expert_ceiling.json")
+    p.add_argument("--expert", action="store_true", help="evaluate the scripted expert as the policy (harness check)")
+    p.add_argument("--no-train", action="store_true", help="skip the training objects' rows")
+    p.add_argument("--force", action="store_true", help="re-evaluate objects already in the JSON")
+    return p.parse_args()
+
+
+def groups_of(args, cfg) -> list[dict]:
+    """[{group, run (name without _s<seed>), test objects}] of the benchmark."""
+    if args.expert:
+        return [dict(group="expert", run=None, test=[], train=args.objects or ["Mug D"])]
+    if args.benchmark == "intra":
+        return [dict(group=f"fold{k}", run=f"intra{k}", test=C.INTRA_FOLDS[k]["test"]) for k in args.folds]
+    test = args.objects or (TINY_TEST if args.preset == "tiny" else C.INTER_TEST)
+    return [dict(group="inter", run="inter", test=test)]
+
+
+def locate(name: str) -> tuple[str, str | None]:
+    """(folder or name, None) if present; (name, why) for a paper object without assets; an unknown
+    name raises (a typo must not pass as 'missing')."""
+    if name not in C.PAPER_OBJECTS and name not in C.available_folders():
+        C.resolve_object(name, download=False)                # raises with close matches
+    try:
+        return C.resolve_object(name, download=False).name, None
+    except C.DVKError:
+        return name, ("no GSO folder identified" if C.PAPER_OBJECTS.get(name, "") is None
+                      else "not in DVK_ASSETS")
+
+
+def load_seed_policies(args, group, seeds):
+    """{seed: (model, meta)} of a group; checks backbone / references against --references."""
+    out = {}
+    for s in seeds:
+        path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
+        bench = f"--benchmark intra --fold {group['run'][5:]}" if group["run"].startswith("intra") else "--benchmark inter"
+        model, meta = P.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --seed {s}")
+        if args.references is not None:
+            refs = C.load_npz(args.references, "python 03_cluster_references.py")
+            if (str(refs["backbone"]), P.references_digest(refs["reference_features"])) != (
+                    meta["backbone"], meta["references_digest"]):
+                raise C.DVKError(f"{path} was trained on another backbone / reference set ({meta['backbone']}, "
+                                 f"{meta['references_digest']}) than {args.references} ({refs['backbone']}, "
+                                 f"{P.references_digest(refs['reference_features'])}); retrain it with 04_train_bc.py")
+        out[s] = (model, meta)
+    return out
+
+
+def evaluate_object(folder, args, cfg, policies, bar_desc):
+    """{seed: [rollout dicts]}, the recorded first rollout and timing, for one object."""
+    meta0 = next(iter(policies.values()))[1] if policies else None
+    size = meta0["camera_image_size"] if meta0 else 96
+    n_env = max(1, min(args.envs, cfg["rollouts"]))
+    envs = [C.make_env(folder, size, render=not args.expert, seed=i) for i in range(n_env)]
+    yaws, seeds, recorded, vit_s, t0, steps = P.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
+    encoders, loop_s = {}, 0.0
+    with C.progress(desc=bar_desc, unit="step") as bar:
+        for s in (cfg["seeds"] if not args.expert else [0]):
+            if args.expert:
+                policy = P.ExpertPolicy(envs)
+            else:
+                model, meta = policies[s]
+                key = (meta["backbone"], meta["references_digest"], meta["vit_image_size"])
+                if key not in encoders:
+                    encoders[key] = P.DVKEncoder(meta["backbone"], meta["references"].numpy(), meta["vit_image_size"])
+                policy = P.DVKPolicy(model, encoders[key])
+            t_loop = time.time()
+            rs = P.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar)
+            loop_s += time.time() - t_loop
+            recorded = recorded or (rs[0] if rs[0].frames else None)
+            seeds[str(s)] = [dict(yaw_deg=r.yaw_deg, success=r.success, steps=r.steps,
+                                  **({"error": r.error} if r.error else {})) for r in rs]
+            steps += sum(r.steps for r in rs)
+    for e in envs:
+        e.close()
+    vit_s = sum(e.seconds for e in encoders.values())
+    wall = time.time() - t0
+    timing = dict(env_steps=steps, wall_s=round(wall, 2), loop_s=round(loop_s, 2), vit_s=round(vit_s, 2), envs=n_env,
+                  steps_per_s=round(steps / loop_s, 3), vit_only_steps_per_s=round(steps / vit_s, 3) if vit_s else None)
+    return seeds, recorded, timing
+
+
+# --- table, plot, strips ------------------------------------------------------------------------
+
+def per_seed_rates(entry) -> np.ndarray:
+    return np.array([np.mean([r["success"] for r in rs]) for rs in entry["seeds"].values()])     # S
+
+
+def ceiling_cell(folder: str, ceiling: dict) -> str:
+    if folder in ceiling:
+        c = ceiling[folder]
+        return f"{100 * c['rate']:.1f} ({len(c['yaws_deg'])} yaws)"
+    return "not measured" if folder in C.GRASP_HANDLES else "n/a (no expert grasp)"
+
+
+def fmt(rates) -> str:
+    return f"{100 * np.mean(rates):.1f} ± {100 * np.std(rates):.1f}"
+
+
+def write_table(path: Path, results: dict, ceiling: dict) -> None:
+    """Markdown in the paper's format (Tables I-II): Train rows, Test rows, Train Avg., OOD Avg."""
+    col = "Scripted expert" if results["benchmark"] == "expert" else "DVK-MLP"
+    lines = [f"# {results['benchmark']} benchmark: {col}, preset {results['preset']}", "",
+             f"Success rate (%) over {results['rollouts']} rollouts per object and seed (yaw swept over 360°), "
+             f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}. "
+             f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",
+             "", f"| Split | Object | {col} | Expert ceiling |", "|---|---|---|---|"]
+    avgs = {}
+    for role, label in (("train", "Train"), ("test", "Test")):
+        for key, e in results["objects"].items():
+            if e["role"] != role:
+                continue
+            if "missing" in e:
+                lines.append(f"| {label} | {e['name']} | missing ({e['missing']}) | {ceiling_cell(e['folder'], ceiling)} |")
+                continue
+            rates = per_seed_rates(e)
+            avgs.setdefault(role, []).append(rates)
+            lines.append(f"| {label} | {e['name']} | {fmt(rates)} | {ceiling_cell(e['folder'], ceiling)} |")
+    for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
+        if role in avgs:
+            lines.append(f"| {label} | ({len(avgs[role])} objects) | {fmt(np.mean(avgs[role], axis=0))} | |")
+    missing = [e["name"] for e in results["objects"].values() if "missing" in e]
+    lines += ["", f"Missing (not evaluated, not in the averages): {', '.join(missing) if missing else 'none'}.", ""]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(path)
+
+
+def write_box_plot(path: Path, results: dict) -> None:
+    """Paper Fig. 5: the distribution of per-object success over the test objects."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = {r: [100 * per_seed_rates(e).mean() for e in results["objects"].values()
+                if e["role"] == r and "missing" not in e] for r in ("train", "test")}
+    fig, ax = plt.subplots(figsize=(4, 3.2))
+    cols = [(f"{r} ({len(v)})", v) for r, v in data.items() if v]
+    ax.boxplot([v for _, v in cols], tick_labels=[c for c, _ in cols])
+    for i, (_, v) in enumerate(cols):
+        ax.scatter(np.full(len(v), i + 1), v, s=10, alpha=0.6)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(f"DVK-MLP, {results['benchmark']} ({results['preset']})", fontsize=9)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_strip(stem: Path, rollout: P.Rollout, n: int = 8) -> None:
+    """Paper Fig. 3: frames of one rollout with the m keypoints as coloured circles (PNG strip + GIF)."""
+    from matplotlib import colormaps
+    from PIL import Image, ImageDraw
+
+    scale, frames = 3, []
+    colours = [tuple(int(255 * c) for c in colormaps["hsv"](k / max(len(rollout.keypoints[0]), 1))[:3])
+               for k in range(len(rollout.keypoints[0]))] if rollout.keypoints else []
+    for img, kp in zip(rollout.frames, rollout.keypoints or [None] * len(rollout.frames)):
+        im = Image.fromarray(img).resize((img.shape[1] * scale, img.shape[0] * scale), Image.NEAREST)
+        if kp is not None:
+            d, W = ImageDraw.Draw(im), im.size[0]
+            for (x, y), col in zip(kp, colours):                 # [-1, 1] -> pixels
+                u, v = (x + 1) / 2 * W, (y + 1) / 2 * im.size[1]
+                d.ellipse([u - 3, v - 3, u + 3, v + 3], outline=col, width=2)
+        frames.append(im)
+    idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).astype(int)
+    strip = Image.new("RGB", (frames[0].size[0] * len(idx), frames[0].size[1]))
+    for j, i in enumerate(idx):
+        strip.paste(frames[i], (j * frames[0].size[0], 0))
+    for suffix, save in ((".png", lambda p: strip.save(p, format="PNG")),
+                         (".gif", lambda p: frames[0].save(p, format="GIF", save_all=True, append_images=frames[1::2],
+                                                          duration=100, loop=0))):
+        tmp = stem.with_name(f".{stem.name}{suffix}.tmp")
+        save(tmp)
+        tmp.replace(stem.with_name(stem.name + suffix))
+
+
+def main():
+    # 1. settings
+    args = parse_args()
+    cfg = dict(EVAL[args.preset])
+    for k in ("rollouts", "horizon", "seeds"):
+        if getattr(args, k) is not None:
+            cfg[k] = getattr(args, k)
+    if args.expert:
+        cfg["seeds"] = [0]
+    if cfg["rollouts"] < 1 or cfg["horizon"] < 1 or args.envs < 1:
+        raise C.DVKError("--rollouts, --horizon and --envs must be >= 1")
+    out = C.ensure_writable_dir(args.results)
+    bench = "expert" if args.expert else args.benchmark
+    json_path = out / f"{bench}.json"
+    ceiling_path = args.ceiling or out / "expert_ceiling.json"
+    ceiling = json.loads(ceiling_path.read_text()) if ceiling_path.exists() else {}
+    C.seed_everything(0)
+    torch.set_num_threads(args.threads)
+
+    # 2. the plan: groups (folds), their policies and objects; unknown names fail here
+    groups = groups_of(args, cfg)
+    plan = []
+    for g in groups:
+        policies = {} if args.expert else load_seed_policies(args, g, cfg["seeds"])
+        train = g.get("train") or ([] if args.no_train else next(iter(policies.values()))[1]["train_objects"])
+        for role, names in (("train", train), ("test", g["test"])):
+            for name in names:
+                folder, why = locate(name)
+                plan.append((g["group"], role, name, folder, why, policies))
+    results = json.loads(json_path.read_text()) if json_path.exists() else {}
+    same = {k: results.get(k) for k in ("rollouts", "horizon", "seeds")} == {k: cfg[k] for k in ("rollouts", "horizon", "seeds")}
+    if not same and results:
+        print(f"{json_path}: made with other rollouts/horizon/seeds; starting it afresh")
+    results = results if same and not args.force else {}
+    results.update(benchmark=bench, preset=args.preset, rollouts=cfg["rollouts"], horizon=cfg["horizon"],
+                   seeds=cfg["seeds"], objects=results.get("objects", {}))
+    strips = C.ensure_writable_dir(out / bench)
+
+    # 3. per object: R rollouts x S seeds, written as soon as the object is done
+    for group, role, name, folder, why, policies in plan:
+        key = f"{group}/{folder}"
+        if key in results["objects"] and "missing" not in results["objects"][key]:   # missing: look again
+            print(f"{key}: already evaluated, skipping (--force to redo)")
+            continue
+        entry = dict(name=C.display_name(folder), folder=folder, group=group, role=role)
+        if why:
+            entry["missing"] = why
+        else:
+            entry["seeds"], recorded, entry["timing"] = evaluate_object(folder, args, cfg, policies, f"{group} {entry['name']}")
+            if recorded is not None:
+                write_strip(strips / f"{group}_{folder}_rollout", recorded)
+            t = entry["timing"]
+            print(f"{entry['name']:>18}: success {fmt(per_seed_rates(entry))} %, {t['env_steps']} env steps in "
+                  f"{t['loop_s']:.1f} s = {t['steps_per_s']:.2f} steps/s with {t['envs']} envs in lockstep "
+                  f"(ViT-only bound {t['vit_only_steps_per_s']} steps/s)")
+        results["objects"][key] = entry
+        C.save_json_atomic(json_path, results)
+        write_table(out / f"{bench}.md", results, ceiling)
+
+    # 4. the table and the box plot
+    write_table(out / f"{bench}.md", results, ceiling)
+    write_box_plot(out / f"{bench}_box.png", results)
+    print((out / f"{bench}.md").read_text())
+    print(f"wrote {json_path}, {out / f'{bench}.md'}, {out / f'{bench}_box.png'} and rollout strips in {strips}")
+
+
+if __name__ == "__main__":
+    C.run_main(main)

@@ -1,0 +1,149 @@
+"""Stages 04-05: BC training, the closed-loop harness, the benchmark outputs and the user errors.
+
+The chain 01 -> 05 runs once at --preset tiny into a temporary folder (module fixture `chain`).
+"""
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def run(script, *args, ok=True):
+    r = subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=900)
+    if ok:
+        assert r.returncode == 0, f"{script} failed:\n{r.stdout[-1500:]}\n{r.stderr[-3000:]}"
+    return r
+
+
+def assert_user_error(r, *words):
+    assert r.returncode == 2, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    for w in words:
+        assert w in last, last
+
+
+@pytest.fixture(scope="module")
+def chain(tiny_demos, tmp_path_factory):
+    """The README's tiny benchmark command, stage by stage, into a temporary folder."""
+    demos, _ = tiny_demos
+    t = tmp_path_factory.mktemp("chain")
+    feats, runs, res = t / "features", t / "runs", t / "results"
+    run("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", feats)
+    run("03_cluster_references.py", "--preset", "tiny", "--features", feats, "--demos", demos,
+        "--out", feats / "references.npz")
+    run("01_collect_demos.py", "--ceiling", "--preset", "tiny", "--ceiling-yaws", 2, "--results", res)
+    train = run("04_train_bc.py", "--preset", "tiny", "--demos", demos, "--features", feats,
+                "--references", feats / "references.npz", "--runs", runs)
+    ev = run("05_evaluate.py", "--preset", "tiny", "--runs", runs, "--results", res,
+             "--references", feats / "references.npz")
+    return dict(demos=demos, features=feats, runs=runs, results=res, train=train, eval=ev)
+
+
+def test_bc_loss_goes_down(chain):
+    """Tiny run (20 epochs x 25 Adam steps on 2 x 2 demos): the MSE of eq. 3 drops >= 10x
+    (measured 66x: 0.19 -> 0.003)."""
+    log = [json.loads(l) for l in (chain["runs"] / "inter_s0" / "train_log.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in log] == list(range(1, 21))
+    assert log[0]["loss"] / log[-1]["loss"] >= 10, (log[0]["loss"], log[-1]["loss"])
+    assert "success" in log[-1] and 0.0 <= log[-1]["success"] <= 1.0          # the rollout check ran
+
+
+def test_policy_file_holds_what_evaluation_needs(chain):
+    import policy_part as P
+
+    model, meta = P.load_policy(chain["runs"] / "inter_s0" / "policy.pt", "04")
+    refs = np.load(chain["features"] / "references.npz")
+    assert meta["backbone"] == str(refs["backbone"]) and meta["vit_image_size"] == 112
+    assert meta["camera_image_size"] == 96 and meta["in_dim"] == 2 * len(refs["reference_features"]) + 9
+    assert np.allclose(meta["references"].numpy(), refs["reference_features"])
+    assert meta["train_objects"] == ["Room_Essentials_Mug_White_Yellow", "Craftsman_Grip_Screwdriver_Phillips_Cushion"]
+    assert float(model.in_std.min()) > 0 and meta["config"]["epochs"] == 20
+
+
+def test_tiny_benchmark_outputs_and_json_matches_table(chain):
+    res = chain["results"]
+    data = json.loads((res / "inter.json").read_text())
+    table = (res / "inter.md").read_text()
+    assert (res / "inter_box.png").stat().st_size > 1000
+    strips = sorted(p.name for p in (res / "inter").iterdir())
+    assert len([s for s in strips if s.endswith(".gif")]) == 3 and len([s for s in strips if s.endswith(".png")]) == 3
+    ceiling = json.loads((res / "expert_ceiling.json").read_text())
+    rows = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 4 and cells[0] in ("Train", "Test"):
+            rows[cells[1]] = cells
+    assert set(rows) == {"Mug D", "Screwdriver", "Mug A", "Kidcup"}
+    for key, e in data["objects"].items():
+        cells = rows[e["name"]]
+        if e["name"] == "Kidcup":
+            assert "missing" in e and cells[2].startswith("missing")
+            continue
+        rates = [np.mean([r["success"] for r in rs]) for rs in e["seeds"].values()]
+        assert len(e["seeds"]["0"]) == 2 and all(0 < r["steps"] <= 30 for r in e["seeds"]["0"])
+        assert cells[2] == f"{100 * np.mean(rates):.1f} ± {100 * np.std(rates):.1f}"
+        if e["role"] == "train":        # the expert ceiling sits beside every training object
+            assert cells[3] == f"{100 * ceiling[e['folder']]['rate']:.1f} (2 yaws)", cells
+        else:
+            assert cells[3] == "not measured"          # Mug A: the expert can grasp it, not swept here
+    train_avg = np.mean([np.mean([r["success"] for r in data["objects"][k]["seeds"]["0"]])
+                         for k in data["objects"] if data["objects"][k]["role"] == "train"])
+    assert re.search(rf"\| Train Avg\. \| \(2 objects\) \| {100 * train_avg:.1f} ± 0\.0 \|", table)
+    assert "Missing (not evaluated, not in the averages): Kidcup." in table
+
+
+def test_rerun_skips_finished_objects(chain):
+    r = run("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", chain["results"])
+    assert r.stdout.count("already evaluated, skipping") == 3
+
+
+def test_expert_through_the_harness_reproduces_its_ceiling(tmp_path):
+    """The harness (placement, reset, lockstep stepping, success check) run with the scripted expert
+    as the policy gives, yaw by yaw, the expert's own ceiling on Mug D (4 yaws: 0, 90, 180, 270;
+    measured [True, False, True, False]: the 90/270 deg wedges are infeasible)."""
+    run("01_collect_demos.py", "--ceiling", "--objects", "Mug D", "--ceiling-yaws", 4, "--results", tmp_path)
+    run("05_evaluate.py", "--expert", "--objects", "Mug D", "--rollouts", 4, "--horizon", 200, "--results", tmp_path)
+    ceiling = json.loads((tmp_path / "expert_ceiling.json").read_text())["Room_Essentials_Mug_White_Yellow"]
+    got = json.loads((tmp_path / "expert.json").read_text())["objects"]["expert/Room_Essentials_Mug_White_Yellow"]
+    rollouts = got["seeds"]["0"]
+    assert [r["yaw_deg"] for r in rollouts] == ceiling["yaws_deg"]
+    assert [r["success"] for r in rollouts] == ceiling["success"]
+    assert 0 < sum(ceiling["success"]) < 4                          # both outcomes occur
+    assert f"| Train | Mug D | {100 * ceiling['rate']:.1f} ± 0.0 | {100 * ceiling['rate']:.1f} (4 yaws) |" in \
+        (tmp_path / "expert.md").read_text()
+
+
+def test_evaluating_before_training(tmp_path):
+    r = run("05_evaluate.py", "--preset", "tiny", "--runs", tmp_path / "none", "--results", tmp_path, ok=False)
+    assert_user_error(r, "policy.pt not found", "04_train_bc.py")
+
+
+def test_unknown_test_object(chain, tmp_path):
+    r = run("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path,
+            "--objects", "Mug Zz", ok=False)
+    assert_user_error(r, "'Mug Zz'", "not found")
+
+
+def test_policy_from_another_reference_set(chain, tmp_path):
+    refs = dict(np.load(chain["features"] / "references.npz"))
+    refs["reference_features"] = refs["reference_features"][::-1].copy()
+    np.savez(tmp_path / "other.npz", **refs)
+    r = run("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path,
+            "--references", tmp_path / "other.npz", ok=False)
+    assert_user_error(r, "another backbone / reference set")
+
+
+def test_training_on_features_of_another_backbone(chain, tmp_path):
+    refs = dict(np.load(chain["features"] / "references.npz"))
+    refs["backbone"] = np.str_("dino_vits8")
+    np.savez(tmp_path / "refs_s8.npz", **refs)
+    r = run("04_train_bc.py", "--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
+            "--references", tmp_path / "refs_s8.npz", "--runs", tmp_path, ok=False)
+    assert_user_error(r, "dinov2_vits14_imgfocus", "dino_vits8", "re-extract or re-cluster")
