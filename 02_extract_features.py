@@ -29,9 +29,6 @@ import torch
 
 import common as C
 
-# ViT input side per preset (move into C.PRESETS as the key `vit_image_size`): the tiny preset's
-# 112 px (8 x 8 grid of 14 px patches) keeps CI fast; the paper's ViT sees 224 px.
-VIT_IMAGE_SIZE = {"tiny": 112, "cpu": 224, "paper": 224}
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
 
 
@@ -102,7 +99,7 @@ def main():
     args = parse_args()
     names = args.objects or C.PRESETS[args.preset]["objects"]
     folders = [C.folder_name(n) for n in names]
-    image_size = args.image_size or C.PRESETS[args.preset].get("vit_image_size", VIT_IMAGE_SIZE[args.preset])
+    image_size = args.image_size or C.PRESETS[args.preset]["vit_image_size"]
     dtype = DTYPES[args.dtype]
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -24,7 +24,6 @@ and features/figures/keypoints.png, features/figures/similarity.png (--figures).
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
@@ -33,9 +32,6 @@ import torch
 
 import common as C
 
-# Frames kept per object for the bag of features (move into C.PRESETS as `cluster_every`): the
-# paper clusters all J images; every 2nd / 8th frame keeps the cpu / paper bag near 1M x 384.
-CLUSTER_EVERY = {"tiny": 1, "cpu": 2, "paper": 8}
 FEATURE_FIELDS = ("backbone", "grid", "image_size")   # must agree across objects
 
 
@@ -116,13 +112,6 @@ def cluster(x: torch.Tensor, M: int, iters: int, seed: int, J: int, N: int):
     return res, sizes, seconds
 
 
-def save_figure(fig, path: Path) -> None:
-    """PNG written beside its final name, then renamed (as C.save_npz_atomic)."""
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
-
-
 def figure_frames(f: dict, n: int) -> np.ndarray:
     """n frame indices spread over the object's first episode (approach, grasp, lift)."""
     s = f["episode_starts"]
@@ -156,7 +145,7 @@ def draw_keypoints(names, folders, feats, refs, demos_dir, n_frames, path):
             ax.set_title(f"{C.display_name(folder)}, frame {t}", fontsize=8)
             ax.axis("off")
     fig.suptitle(f"DVK keypoints: the patch closest to each of m={m} references", fontsize=9)
-    save_figure(fig, path)
+    C.save_figure_atomic(fig, path)
     plt.close(fig)
 
 
@@ -200,7 +189,7 @@ def draw_similarity(names, folders, feats, ref, ref_rank, demos_dir, path):
         ax.axis("off")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="cosine similarity")
     fig.suptitle(f"similarity to reference f_{ref_rank} (red: its keypoint)", fontsize=9)
-    save_figure(fig, path)
+    C.save_figure_atomic(fig, path)
     plt.close(fig)
 
 
@@ -209,7 +198,7 @@ def main():
     args = parse_args()
     names = args.objects or C.PRESETS[args.preset]["objects"]
     folders = [C.folder_name(n) for n in names]
-    every = args.every or C.PRESETS[args.preset].get("cluster_every", CLUSTER_EVERY[args.preset])
+    every = args.every or C.PRESETS[args.preset]["cluster_every"]
     if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
         raise C.DVKError(f"need --every >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
                          f"M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")

@@ -108,6 +108,15 @@ def save_json_atomic(path: Path, obj) -> None:
         raise
 
 
+def save_figure_atomic(fig, path: Path, dpi: int = 110) -> None:
+    """PNG written beside its final name, then renamed (as save_npz_atomic)."""
+    path = Path(path)
+    ensure_writable_dir(path.parent)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    os.replace(tmp, path)
+
+
 def load_npz(path: Path, what_to_run: str) -> dict:
     """Load a stage output; a missing file names the command that makes it."""
     path = Path(path)
@@ -129,11 +138,16 @@ def progress(iterable=None, disable: bool = False, **kwargs):
 #   cpu   - what a 2-core laptop runs in hours
 #   paper - the paper's protocol (Sec. V-VI): 60 demos per object, 50 rollouts x 3 seeds
 PRESETS = {
-    "tiny": dict(objects=["Mug D", "Screwdriver"], demos=2, image_size=96, max_attempts=12),
-    "cpu": dict(objects=["Mug D", "Pan", "Screwdriver"], demos=20, image_size=224, max_attempts=120),
+    "tiny": dict(objects=["Mug D", "Screwdriver"], demos=2, image_size=96, max_attempts=12,
+                 vit_image_size=112, cluster_every=1),
+    "cpu": dict(objects=["Mug D", "Pan", "Screwdriver"], demos=20, image_size=224, max_attempts=120,
+                vit_image_size=224, cluster_every=2),
     "paper": dict(objects=["Mug A", "Mug B", "Mug C", "Mug D", "Pan", "Screwdriver"], demos=60,
-                  image_size=224, max_attempts=400),
+                  image_size=224, max_attempts=400, vit_image_size=224, cluster_every=8),
 }
+# image_size: camera pixels; vit_image_size: the ViT's input (112 px = 8 x 8 patches keeps CI fast,
+# 224 = 16 x 16 as in the paper); cluster_every: every k-th frame goes into the bag of features
+# (the paper clusters all J images; every 8th keeps the paper bag near 1M x 384).
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,8 +17,7 @@ if "DVK_ASSETS" not in os.environ and (ROOT.parent / "shared" / "gso").is_dir():
 
 @pytest.fixture(scope="session")
 def tiny_demos(tmp_path_factory):
-    """Stage 01 at --preset tiny, run once per test session: (demos folder, CompletedProcess).
-    (tests/test_collect.py still defines its own module fixture of this name, which wins there.)"""
+    """Stage 01 at --preset tiny, run once per test session: (demos folder, CompletedProcess)."""
     out = tmp_path_factory.mktemp("demos")
     result = subprocess.run([sys.executable, str(ROOT / "01_collect_demos.py"), "--preset", "tiny", "--out", str(out)],
                             cwd=ROOT, capture_output=True, text=True, timeout=900)

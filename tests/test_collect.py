@@ -20,14 +20,6 @@ def run_stage(*args, env=None):
                           capture_output=True, text=True, env=full_env, timeout=900)
 
 
-@pytest.fixture(scope="module")
-def tiny_demos(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demos")
-    result = run_stage("--preset", "tiny", "--out", str(out))
-    assert result.returncode == 0, result.stderr[-2000:]
-    return out, result
-
-
 def test_tiny_collection_writes_well_formed_npz(tiny_demos):
     out, result = tiny_demos
     preset = C.PRESETS["tiny"]
