@@ -25,7 +25,7 @@ the earlier one). Presets (an epoch = `steps` gradient steps, robomimic's conven
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
 
 Writes runs/<name>/policy.pt (weights, input normalisation, references, backbone, ViT input size,
-camera image size, config; see policy_part.save_policy) and runs/<name>/train_log.jsonl (one line
+camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
 per epoch: loss; and success where rolled out). <name> defaults to <benchmark>[<fold>]_s<seed>.
 """
 from __future__ import annotations
@@ -40,7 +40,6 @@ import numpy as np
 import torch
 
 import common as C
-import policy_part as P
 
 TRAIN = {  # paper Sec. V "Evaluation" (600 epochs, roll out every 20) and robomimic's BC defaults
     "paper": dict(epochs=600, steps=500, batch=16, lr=1e-4, hidden=(1024, 1024), eval_every=20, eval_rollouts=10,
@@ -63,8 +62,8 @@ def parse_args():
     p.add_argument("--references", type=Path, default=Path("features/references.npz"), help="stage 03's references")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="parent folder of runs/<name>/")
     p.add_argument("--name", help="run name; default <benchmark>[<fold>]_s<seed>")
-    p.add_argument("--encoder", choices=sorted(P.ENCODERS), default="dvk", help="visual state (dvk: keypoints K(I))")
-    p.add_argument("--head", choices=sorted(P.HEADS), default="mlp", help="policy head")
+    p.add_argument("--encoder", choices=sorted(C.ENCODERS), default="dvk", help="visual state (dvk: keypoints K(I))")
+    p.add_argument("--head", choices=sorted(C.HEADS), default="mlp", help="policy head")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
@@ -109,8 +108,8 @@ def build_dataset(names, args, refs):
         if len(demo["actions"]) != len(feat["keys"]):
             raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature "
                              f"frames; rerun 02_extract_features.py --force")
-        kp = P.ENCODERS[args.encoder].offline(feat, refs["reference_features"])    # T x m x 2
-        X.append(P.policy_input(kp, demo["proprio"]))                              # T x (2m + 9)
+        kp = C.ENCODERS[args.encoder].offline(feat, refs["reference_features"])    # T x m x 2
+        X.append(C.policy_input(kp, demo["proprio"]))                              # T x (2m + 9)
         Y.append(torch.as_tensor(demo["actions"], dtype=torch.float32))            # T x 4
         cam.add(int(demo["image_size"]))
     if len(cam) != 1:
@@ -122,10 +121,10 @@ def rollout_check(model, encoder, envs_by_object, cfg, seed):
     """Success rate of the current weights in the training environments (yaws evenly over 360 deg,
     shifted by the seed so checks and the final evaluation do not share yaws)."""
     model.eval()
-    policy, results = P.DVKPolicy(model, encoder), {}
+    policy, results = C.DVKPolicy(model, encoder), {}
     for name, envs in envs_by_object.items():
-        yaws = [(y + 7.0 * seed) % 360 for y in P.even_yaws(cfg["eval_rollouts"])]
-        rs = P.run_lockstep(envs, policy, yaws, cfg["horizon"])
+        yaws = [(y + 7.0 * seed) % 360 for y in C.even_yaws(cfg["eval_rollouts"])]
+        rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"])
         results[name] = float(np.mean([r.success for r in rs]))
     model.train()
     return float(np.mean(list(results.values()))), results
@@ -151,12 +150,12 @@ def main():
           f"(m = {len(refs['reference_features'])}), camera {camera_size} px")
 
     # 3. policy pi(s, K(I)) with the input statistics inside, Adam
-    model = P.HEADS[args.head](X.shape[1], Y.shape[1], cfg["hidden"])
+    model = C.HEADS[args.head](X.shape[1], Y.shape[1], cfg["hidden"])
     model.set_normalisation(X)
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
     meta = dict(head=args.head, encoder=args.encoder, hidden=list(cfg["hidden"]), in_dim=int(X.shape[1]),
                 references=torch.as_tensor(refs["reference_features"]),
-                references_digest=P.references_digest(refs["reference_features"]),
+                references_digest=C.references_digest(refs["reference_features"]),
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
                 camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
@@ -165,7 +164,7 @@ def main():
     # 4. environments + live encoder for the rollout checks (checkpoint selection, paper Sec. V)
     envs_by_object, encoder = {}, None
     if cfg["eval_rollouts"] > 0:
-        encoder = P.DVKEncoder(meta["backbone"], refs["reference_features"], meta["vit_image_size"])
+        encoder = C.DVKEncoder(meta["backbone"], refs["reference_features"], meta["vit_image_size"])
         n_env = max(1, min(args.envs, cfg["eval_rollouts"]))
         envs_by_object = {n: [C.make_env(n, camera_size, render=True, seed=args.seed + i) for i in range(n_env)]
                           for n in names}
@@ -190,7 +189,7 @@ def main():
         last_unchecked = not envs_by_object and epoch == cfg["epochs"]           # no rollouts: keep the last
         if last_unchecked or check and (best is None or entry["success"] > best["success"]):
             best = entry
-            P.save_policy(run_dir / "policy.pt", model, {**meta, "epoch": epoch, "selection": entry})
+            C.save_policy(run_dir / "policy.pt", model, {**meta, "epoch": epoch, "selection": entry})
         log.append(entry)
         write_log(run_dir / "train_log.jsonl", log)
         bar.set_postfix(loss=f"{entry['loss']:.4f}", **({"success": entry["success"]} if check else {}))

@@ -32,7 +32,6 @@ import numpy as np
 import torch
 
 import common as C
-import policy_part as P
 
 EVAL = {"paper": dict(rollouts=50, horizon=C.HORIZON, seeds=[0, 1, 2]),
         "cpu": dict(rollouts=10, horizon=C.HORIZON, seeds=[0]),
@@ -90,14 +89,14 @@ def load_seed_policies(args, group, seeds):
     for s in seeds:
         path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
         bench = f"--benchmark intra --fold {group['run'][5:]}" if group["run"].startswith("intra") else "--benchmark inter"
-        model, meta = P.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --seed {s}")
+        model, meta = C.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --seed {s}")
         if args.references is not None:
             refs = C.load_npz(args.references, "python 03_cluster_references.py")
-            if (str(refs["backbone"]), P.references_digest(refs["reference_features"])) != (
+            if (str(refs["backbone"]), C.references_digest(refs["reference_features"])) != (
                     meta["backbone"], meta["references_digest"]):
                 raise C.DVKError(f"{path} was trained on another backbone / reference set ({meta['backbone']}, "
                                  f"{meta['references_digest']}) than {args.references} ({refs['backbone']}, "
-                                 f"{P.references_digest(refs['reference_features'])}); retrain it with 04_train_bc.py")
+                                 f"{C.references_digest(refs['reference_features'])}); retrain it with 04_train_bc.py")
         out[s] = (model, meta)
     return out
 
@@ -108,20 +107,20 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
     size = meta0["camera_image_size"] if meta0 else 96
     n_env = max(1, min(args.envs, cfg["rollouts"]))
     envs = [C.make_env(folder, size, render=not args.expert, seed=i) for i in range(n_env)]
-    yaws, seeds, recorded, vit_s, t0, steps = P.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
+    yaws, seeds, recorded, vit_s, t0, steps = C.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
     encoders, loop_s = {}, 0.0
     with C.progress(desc=bar_desc, unit="step") as bar:
         for s in (cfg["seeds"] if not args.expert else [0]):
             if args.expert:
-                policy = P.ExpertPolicy(envs)
+                policy = C.ExpertPolicy(envs)
             else:
                 model, meta = policies[s]
                 key = (meta["backbone"], meta["references_digest"], meta["vit_image_size"])
                 if key not in encoders:
-                    encoders[key] = P.DVKEncoder(meta["backbone"], meta["references"].numpy(), meta["vit_image_size"])
-                policy = P.DVKPolicy(model, encoders[key])
+                    encoders[key] = C.DVKEncoder(meta["backbone"], meta["references"].numpy(), meta["vit_image_size"])
+                policy = C.DVKPolicy(model, encoders[key])
             t_loop = time.time()
-            rs = P.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar)
+            rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar)
             loop_s += time.time() - t_loop
             recorded = recorded or (rs[0] if rs[0].frames else None)
             seeds[str(s)] = [dict(yaw_deg=r.yaw_deg, success=r.success, steps=r.steps,
@@ -204,7 +203,7 @@ def write_box_plot(path: Path, results: dict) -> None:
     tmp.replace(path)
 
 
-def write_strip(stem: Path, rollout: P.Rollout, n: int = 8) -> None:
+def write_strip(stem: Path, rollout: C.Rollout, n: int = 8) -> None:
     """Paper Fig. 3: frames of one rollout with the m keypoints as coloured circles (PNG strip + GIF)."""
     from matplotlib import colormaps
     from PIL import Image, ImageDraw

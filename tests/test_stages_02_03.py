@@ -1,7 +1,6 @@
 """Stages 02-03 end to end on the tiny demos (01 tiny -> 02 at 112 px -> 03 every 2nd frame):
 well-formed features and references, the two figures, skipping, and one clear line (exit 2)
 for each bad input a user can cause."""
-import os
 import re
 import shutil
 import subprocess

@@ -10,6 +10,8 @@ import sys
 import numpy as np
 import pytest
 
+import common as C
+
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
@@ -56,9 +58,7 @@ def test_bc_loss_goes_down(chain):
 
 
 def test_policy_file_holds_what_evaluation_needs(chain):
-    import policy_part as P
-
-    model, meta = P.load_policy(chain["runs"] / "inter_s0" / "policy.pt", "04")
+    model, meta = C.load_policy(chain["runs"] / "inter_s0" / "policy.pt", "04")
     refs = np.load(chain["features"] / "references.npz")
     assert meta["backbone"] == str(refs["backbone"]) and meta["vit_image_size"] == 112
     assert meta["camera_image_size"] == 96 and meta["in_dim"] == 2 * len(refs["reference_features"]) + 9
