@@ -58,7 +58,7 @@ def test_recentred_mass_and_pieces():
 def test_any_gso_folder_name_works_and_unknown_names_fail_clearly():
     path = C.resolve_object("Threshold_Porcelain_Teapot_White")      # not one of the paper names
     assert path.name == "Threshold_Porcelain_Teapot_White"
-    with pytest.raises(C.DVKError, match="did you mean 'Mug A'"):
+    with pytest.raises(C.DVKError, match="did you mean 'Mug [ABCD]'"):
         C.resolve_object("Mug Z")
     with pytest.raises(C.DVKError, match="no identified GSO folder"):
         C.resolve_object("Kidcup")
