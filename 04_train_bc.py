@@ -10,7 +10,7 @@ again. An MLP pi(s, K(I)) is fitted to the expert actions with the BC loss (pape
 
 with Adam. As in the paper (after robomimic) the policy is rolled out in the training
 environments every `eval_every` epochs and the checkpoint with the best success is kept (ties:
-the earlier one). Presets (an epoch = `steps` gradient steps, robomimic's convention):
+the later one). Presets (an epoch = `steps` gradient steps, robomimic's convention):
     paper  600 epochs x 500 steps, batch 16, lr 1e-4, MLP 1024-1024, rollouts every 20 epochs:
            10 per training object (yaws evenly over 360 deg), horizon 200
     cpu    100 epochs x 100 steps, batch 64, lr 1e-3, MLP 1024-1024, every 20 epochs:
@@ -187,7 +187,8 @@ def main():
         if check:
             entry["success"], entry["success_per_object"] = rollout_check(model, encoder, envs_by_object, cfg, args.seed)
         last_unchecked = not envs_by_object and epoch == cfg["epochs"]           # no rollouts: keep the last
-        if last_unchecked or check and (best is None or entry["success"] > best["success"]):
+        # >=: on a tie the later, longer-trained checkpoint wins
+        if last_unchecked or check and (best is None or entry["success"] >= best["success"]):
             best = entry
             C.save_policy(run_dir / "policy.pt", model, {**meta, "epoch": epoch, "selection": entry})
         log.append(entry)

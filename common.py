@@ -1616,6 +1616,10 @@ class DVKPolicy:
         kp = self.encoder(images)                                                  # B x m x 2
         s = np.stack([proprio_from_obs(o) for o in obs_list])                    # B x 9
         a = self.model(policy_input(kp, s)).clamp(-1, 1)                           # B x 4
+        # robosuite's Panda gripper moves by 0.2 * sign(grip) every step, so any small non-zero
+        # regression output would drift it shut (or open) on the way to the object; the expert's
+        # grip commands are -1 / 0 / +1, and so are the policy's after rounding.
+        a[:, 3] = a[:, 3].round()
         return a.numpy(), kp.numpy()
 
 
