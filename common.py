@@ -222,7 +222,7 @@ def assets_root() -> Path | None:
     root = os.environ.get("DVK_ASSETS")
     if root is None:
         return None
-    root = Path(root)
+    root = Path(root).resolve()          # absolute: the generated MJCF names mesh files by path
     if not root.is_dir():
         raise DVKError(f"DVK_ASSETS={root} is not a directory; point it at a GSO folder tree, e.g. "
                        "export DVK_ASSETS=../shared/gso")

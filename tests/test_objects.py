@@ -72,3 +72,17 @@ def test_image_is_flipped_upright():
     env.close()
     # the white table fills the bottom rows, the darker robot/background the top rows
     assert image[-8:].mean() > image[:8].mean() + 20
+
+
+def test_relative_assets_path_works(monkeypatch, tmp_path):
+    """The README's `export DVK_ASSETS=../shared/gso` is relative; the generated MJCF must still
+    find the meshes from the cache folder."""
+    assets = Path(os.environ["DVK_ASSETS"]).resolve()
+    monkeypatch.chdir(assets.parent)
+    monkeypatch.setenv("DVK_ASSETS", assets.name)
+    monkeypatch.setenv("DVK_CACHE", str(tmp_path))
+    env = C.make_env("Mug D", render=False)
+    env.set_next_placement(0.0)
+    env.reset()
+    assert env.geometry.path.is_absolute() and abs(env.object_pose()[0][2] - C.TABLE_TOP_Z) < 0.1
+    env.close()
