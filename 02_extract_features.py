@@ -13,6 +13,8 @@ vote of stage 03 thresholds with tau (Amir et al.; paper Sec. IV). Nothing is tr
 Reads demos/<folder>.npz (stage 01). Writes features/<folder>.npz:
     keys          float16 T x N x N x 384   last-block 'key' facet, heads concatenated
     saliency      float16 T x N x N         [CLS] attention, head mean, min-max normalised per image
+    cls, gem      float16 T x 384           final [CLS] token, GeM-pooled patch tokens (the paper's
+                                            Table III ablations feed these to the policy instead)
     backbone, grid (N), image_size (the ViT's input side), demo_image_size, frames (T of the demo),
     episode_starts (copied from the demo), object, dtype
 bf16 is the default on CPU: its keys agree with fp32 at cosine >= 0.9999 and it runs ~2-3x faster
@@ -74,6 +76,9 @@ def is_finished(path: Path, backbone: str, image_size: int, frames: int) -> bool
     try:
         with np.load(path, allow_pickle=False) as f:
             made = (str(f["backbone"]), int(f["image_size"]), int(f["frames"]))
+            if "cls" not in f.files:
+                print(f"{path} predates the [CLS]/GeM outputs; recomputing it")
+                return False
     except (OSError, KeyError, ValueError):
         print(f"{path} is unreadable or lacks backbone/image_size/frames; recomputing it")
         return False
@@ -85,13 +90,13 @@ def is_finished(path: Path, backbone: str, image_size: int, frames: int) -> bool
 
 
 def extract(model, info, images, image_size, batch_size, dtype, name, path):
-    """keys f16 T x N x N x 384 and saliency f16 T x N x N of every frame; fails on NaN/inf."""
-    keys, saliency = C.extract_features(model, images, image_size, batch_size=batch_size, dtype=dtype,
-                                        progress=True)
-    if not (np.isfinite(keys).all() and np.isfinite(saliency).all()):
+    """keys T x N x N x 384, saliency T x N x N, cls and gem T x 384 (f16) of every frame; fails on NaN/inf."""
+    keys, saliency, cls, gem = C.extract_features(model, images, image_size, batch_size=batch_size, dtype=dtype,
+                                                  progress=True, pooled=True)
+    if not all(np.isfinite(a).all() for a in (keys, saliency, cls, gem)):
         raise C.DVKError(f"{info['backbone']} ({info['source']}) gave NaN/inf features for {name!r}; "
                          f"nothing was written to {path}; check --weights or try --dtype fp32")
-    return keys, saliency
+    return dict(keys=keys, saliency=saliency, cls=cls, gem=gem)
 
 
 def main():
@@ -128,10 +133,10 @@ def main():
             print(f"{path} exists, skipping {name!r} (pass --force to recompute)")
             continue
         t0, c0 = time.perf_counter(), time.process_time()
-        keys, saliency = extract(model, info, images, image_size, args.batch_size, dtype, name, path)
+        arrays = extract(model, info, images, image_size, args.batch_size, dtype, name, path)
         seconds = time.perf_counter() - t0
         cpu_total += time.process_time() - c0
-        C.save_npz_atomic(path, keys=keys, saliency=saliency,             # T x N x N x 384, T x N x N
+        C.save_npz_atomic(path, **arrays,                     # keys T x N x N x 384, saliency T x N x N, ...
                           backbone=np.str_(args.backbone), grid=np.int64(N), image_size=np.int64(image_size),
                           frames=np.int64(len(images)), object=np.str_(folder), dtype=np.str_(args.dtype),
                           **copied)

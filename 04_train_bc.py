@@ -1,6 +1,6 @@
-"""Stage 04 - behaviour cloning on DVK keypoints (paper Sec. IV "Policy Learning", Sec. V "Evaluation").
+"""Stage 04 - behaviour cloning on DVK keypoints and on the baselines' states (paper Sec. IV "Policy Learning", Sec. V).
 
-The state of the policy is the keypoint vector K(I) of the camera image (for each of the m
+The state of the DVK policy is the keypoint vector K(I) of the camera image (for each of the m
 reference features f_k, the grid coordinate of the most similar patch, 2m numbers in [-1, 1])
 plus the proprioception s (eef position, quaternion, gripper; 9 numbers). K(I) is computed from
 stage 02's saved 'key' features and stage 03's references: the ViT is never run on the demos
@@ -8,31 +8,43 @@ again. An MLP pi(s, K(I)) is fitted to the expert actions with the BC loss (pape
 
     argmin_theta  E_(I, s, a) ~ D_E  || pi(s, K(I)) - a ||^2
 
-with Adam. As in the paper (after robomimic) the policy is rolled out in the training
-environments every `eval_every` epochs and the checkpoint with the best success is kept (ties:
-the later one). Presets (an epoch = `steps` gradient steps, robomimic's convention):
+with Adam. One training loop serves every method = --encoder x --head (common.BCPolicy):
+    encoders  dvk (K(I)); cls, cls_gem (the same ViT's [CLS] / [CLS] ++ GeM-pooled patch tokens,
+              paper Table III; saved by stage 02 too); scratch (robomimic: ResNet-18 + spatial
+              softmax (32 keypoints) + linear 64, random 76/84 crops, trained on the demo images);
+              sl, dino, r3m (frozen pretrained ResNet-50 + spatial softmax), mvp, vc1, soup (frozen
+              MAE ViT-B/16 [CLS]) from local weight files (--weights; they cannot download here)
+    heads     mlp (eq. 3) or rnn (robomimic BC-RNN: LSTM 2 layers -> 5-mode GMM, NLL on windows of 10)
+As in the paper (after robomimic) the policy is rolled out in the training environments every
+`eval_every` epochs and the checkpoint with the best success is kept (ties: the later one).
+Presets (an epoch = `steps` gradient steps, robomimic's convention):
     paper  600 epochs x 500 steps, batch 16, lr 1e-4, MLP 1024-1024, rollouts every 20 epochs:
-           10 per training object (yaws evenly over 360 deg), horizon 200
+           10 per training object (yaws evenly over 360 deg), horizon 200; RNN 2 x 1000
     cpu    100 epochs x 100 steps, batch 64, lr 1e-3, MLP 1024-1024, every 20 epochs:
-           3 rollouts per training object, horizon 200
+           3 rollouts per training object, horizon 200. Image encoders: 40 epochs x 50 steps of
+           batch 32, every 10 epochs; RNN: 2 x 400, 4 sequences x 25 steps per epoch
     tiny   20 epochs x 25 steps, batch 64, lr 1e-3, MLP 256-256, one check after the last epoch:
            1 rollout per training object, horizon 30 (a smoke test of the mechanics: nothing lifts
-           in 30 steps, so the selection is trivial)
+           in 30 steps, so the selection is trivial). Image encoders 4 x 5 steps of batch 8
 
     python 04_train_bc.py --preset tiny                                    # after 01..03 --preset tiny
     python 04_train_bc.py --preset cpu --benchmark inter                   # Mug D, Pan, Screwdriver
+    python 04_train_bc.py --preset cpu --encoder scratch --head rnn        # Scratch-RNN
+    python 04_train_bc.py --preset cpu --encoder cls_gem                   # [CLS]+GeM-MLP (Table III)
+    python 04_train_bc.py --preset cpu --references features/refs_M25.npz  # DVK M=25/m=12 (03 --M 25 --m 12)
+    python 04_train_bc.py --preset cpu --encoder r3m --weights ~/r3m_50/model.pt
     python 04_train_bc.py --preset paper --benchmark intra --fold 0 --references features/refs_intra0.npz
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
 
-Writes runs/<name>/policy.pt (weights, input normalisation, references, backbone, ViT input size,
-camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
-per epoch: loss; and success where rolled out). <name> defaults to <benchmark>[<fold>]_s<seed>.
+Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
+size, camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
+per epoch: loss; and success where rolled out). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
+with <method> = <encoder>-<head> (dvk-mlp, scratch-rnn, clsgem-mlp, dvk-mlp-M25m12, ...).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
@@ -49,6 +61,14 @@ TRAIN = {  # paper Sec. V "Evaluation" (600 epochs, roll out every 20) and robom
     "tiny": dict(epochs=20, steps=25, batch=64, lr=1e-3, hidden=(256, 256), eval_every=20, eval_rollouts=1,
                  horizon=30),
 }
+# Image encoders train a CNN on pixels: far dearer per step on a CPU, so the cpu preset takes fewer,
+# smaller steps (stated in the README); paper = robomimic's image defaults (batch 16, lr 1e-4).
+IMAGE = {"paper": {}, "cpu": dict(epochs=40, steps=50, batch=32, eval_every=10), "tiny": dict(epochs=4, steps=5, batch=8)}
+# BC-RNN (robomimic): LSTM 2 x 1000, sequences of L = 10, GMM with 5 modes; batch = sequences per
+# step (each of L images), so the cpu preset takes 4 per step and half the steps of the image MLP.
+RNN = {"paper": dict(rnn_hidden=1000, rnn_layers=2, gmm_modes=5, seq_len=10),
+       "cpu": dict(rnn_hidden=400, rnn_layers=2, gmm_modes=5, seq_len=10, batch=4, steps=25),
+       "tiny": dict(rnn_hidden=64, rnn_layers=2, gmm_modes=5, seq_len=10, batch=2)}
 
 
 def parse_args():
@@ -57,20 +77,22 @@ def parse_args():
     p.add_argument("--benchmark", choices=["inter", "intra"], default="inter", help="which split's training objects")
     p.add_argument("--fold", type=int, default=0, help="intra only: fold 0..3 (test mug A..D left out)")
     p.add_argument("--objects", nargs="+", help="training objects; default: the split's (tiny: the tiny preset's)")
-    p.add_argument("--demos", type=Path, default=Path("demos"), help="stage 01's <folder>.npz (proprio, actions)")
-    p.add_argument("--features", type=Path, default=Path("features"), help="stage 02's <folder>.npz (keys)")
+    p.add_argument("--demos", type=Path, default=Path("demos"), help="stage 01's <folder>.npz (proprio, actions, images)")
+    p.add_argument("--features", type=Path, default=Path("features"), help="stage 02's <folder>.npz (keys, cls, gem)")
     p.add_argument("--references", type=Path, default=Path("features/references.npz"), help="stage 03's references")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="parent folder of runs/<name>/")
-    p.add_argument("--name", help="run name; default <benchmark>[<fold>]_s<seed>")
-    p.add_argument("--encoder", choices=sorted(C.ENCODERS), default="dvk", help="visual state (dvk: keypoints K(I))")
-    p.add_argument("--head", choices=sorted(C.HEADS), default="mlp", help="policy head")
+    p.add_argument("--name", help="run name; default <benchmark>[<fold>]_<method>_s<seed>, e.g. inter_dvk-mlp_s0")
+    p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), "
+                   "cls / cls_gem (Table III), scratch (ResNet-18 + spatial softmax), sl/dino/r3m/mvp/vc1/soup (pretrained)")
+    p.add_argument("--head", choices=list(C.HEADS), default="mlp", help="policy head: mlp (eq. 3) or rnn (LSTM + GMM)")
+    p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
     p.add_argument("--envs", type=int, default=4, help="environments stepped in lockstep per object during checks")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads; 1 is fastest when other jobs share "
                    "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
-    p.add_argument("--seed", type=int, default=0, help="seed of weights, minibatches and rollouts")
+    p.add_argument("--seed", type=int, default=0, help="seed of weights, minibatches, crops and rollouts")
     return p.parse_args()
 
 
@@ -92,36 +114,60 @@ def load_references(path: Path) -> dict:
     return refs
 
 
-def build_dataset(names, args, refs):
-    """X: T x (2m + 9) keypoints + proprio, Y: T x 4 actions, over all training objects' demos."""
-    X, Y, cam = [], [], set()
+def visual_state(name, folder, demo, args, refs, resize):
+    """The visual part of the dataset for one object: the frozen-ViT state from stage 02's saved
+    features (dvk: K(I), cls, cls_gem; never the ViT again), or the demo images resized for an
+    image encoder (T x 84 x 84 x 3 uint8)."""
+    if resize:
+        return C.resize_images(demo["images"], resize)                           # T x S x S x 3
+    feat = C.load_npz(args.features / f"{folder}.npz", f'python 02_extract_features.py --objects "{name}"')
+    made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
+    want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
+    if made != want:
+        raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
+                         f"({made[2]}x{made[2]} grid) but {args.references} was clustered from {want[0]} at "
+                         f"{want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
+    if len(demo["actions"]) != len(feat["keys"]):
+        raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature "
+                         f"frames; rerun 02_extract_features.py --force")
+    return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
+
+
+def build_dataset(names, args, refs, resize):
+    """obs (T x D states or T x S x S x 3 images), proprio T x 9, actions T x 4 and the episode
+    bounds (E + 1 offsets) over all training objects' demos."""
+    obs, proprio, actions, starts, cam = [], [], [], [0], set()
     for name in names:
         folder = C.folder_name(name)
-        feat = C.load_npz(args.features / f"{folder}.npz", f'python 02_extract_features.py --objects "{name}"')
-        made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
-        want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
-        if made != want:
-            raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
-                             f"({made[2]}x{made[2]} grid) but {args.references} was clustered from {want[0]} at "
-                             f"{want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
         demo = C.load_npz(args.demos / f"{folder}.npz", f'python 01_collect_demos.py --objects "{name}"')
-        if len(demo["actions"]) != len(feat["keys"]):
-            raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature "
-                             f"frames; rerun 02_extract_features.py --force")
-        kp = C.ENCODERS[args.encoder].offline(feat, refs["reference_features"])    # T x m x 2
-        X.append(C.policy_input(kp, demo["proprio"]))                              # T x (2m + 9)
-        Y.append(torch.as_tensor(demo["actions"], dtype=torch.float32))            # T x 4
+        obs.append(visual_state(name, folder, demo, args, refs, resize))
+        proprio.append(torch.as_tensor(demo["proprio"], dtype=torch.float32))   # T x 9
+        actions.append(torch.as_tensor(demo["actions"], dtype=torch.float32))   # T x 4
+        starts += [starts[-1] + int(t) for t in demo["episode_starts"][1:]]
         cam.add(int(demo["image_size"]))
     if len(cam) != 1:
         raise C.DVKError(f"the demos were recorded at different camera sizes {sorted(cam)}; recollect them")
-    return torch.cat(X), torch.cat(Y), cam.pop()
+    X = torch.cat(obs)
+    if not X.dtype == torch.uint8 and not torch.isfinite(X).all():
+        raise C.DVKError("the visual states contain NaN/inf; re-extract the features with 02_extract_features.py --force")
+    return X, torch.cat(proprio), torch.cat(actions), np.array(starts), cam.pop()
 
 
-def rollout_check(model, encoder, envs_by_object, cfg, seed):
+def minibatch_index(starts, batch, seq_len, gen) -> torch.Tensor:
+    """Frames for the MLP (batch) or windows of seq_len consecutive frames inside one episode for
+    the RNN (batch x seq_len), drawn uniformly."""
+    if not seq_len:
+        return torch.randint(int(starts[-1]), (batch,), generator=gen)
+    first = np.concatenate([np.arange(s, e - seq_len + 1) for s, e in zip(starts[:-1], starts[1:])])
+    pick = torch.as_tensor(first)[torch.randint(len(first), (batch,), generator=gen)]
+    return pick[:, None] + torch.arange(seq_len)                                  # B x L
+
+
+def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
     """Success rate of the current weights in the training environments (yaws evenly over 360 deg,
     shifted by the seed so checks and the final evaluation do not share yaws)."""
     model.eval()
-    policy, results = C.DVKPolicy(model, encoder), {}
+    policy, results = C.make_live_policy(model, meta, vit_cache), {}
     for name, envs in envs_by_object.items():
         yaws = [(y + 7.0 * seed) % 360 for y in C.even_yaws(cfg["eval_rollouts"])]
         rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"])
@@ -133,59 +179,69 @@ def rollout_check(model, encoder, envs_by_object, cfg, seed):
 def main():
     # 1. settings and seeding
     args = parse_args()
-    cfg = dict(TRAIN[args.preset])
+    image = args.encoder in C.IMAGE_ENCODERS
+    cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
+           **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
     for k in ("epochs", "eval_every", "eval_rollouts"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
     names = training_objects(args)
-    name = args.name or (f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_s{args.seed}")
+    refs = load_references(args.references)
+    M, m = (int(refs["M"]), int(refs["m"])) if "M" in refs else (C.M_CANDIDATES, len(refs["reference_features"]))
+    method = C.method_id(args.encoder, args.head, M, m)
+    name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"
     run_dir = C.ensure_writable_dir(args.runs / name)
     C.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
 
-    # 2. dataset D_E: K(I) from the saved features (no ViT) + proprio -> actions
-    refs = load_references(args.references)
-    X, Y, camera_size = build_dataset(names, args, refs)                           # T x (2m+9), T x 4
-    print(f"dataset: {len(X)} frames of {', '.join(names)}; input {X.shape[1]} = 2m + 9 "
-          f"(m = {len(refs['reference_features'])}), camera {camera_size} px")
-
-    # 3. policy pi(s, K(I)) with the input statistics inside, Adam
-    model = C.HEADS[args.head](X.shape[1], Y.shape[1], cfg["hidden"])
-    model.set_normalisation(X)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
-    meta = dict(head=args.head, encoder=args.encoder, hidden=list(cfg["hidden"]), in_dim=int(X.shape[1]),
+    # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
+    spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
+                **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
+    resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
+    # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
+    X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
+    spec["state_dim"] = 0 if image else int(X.shape[1])
+    model = C.BCPolicy(spec, load_weights=True)
+    model.set_normalisation(None if image else X, S)
+    print(f"{C.method_label(method)}: {len(X)} frames ({len(starts) - 1} episodes) of {', '.join(names)}; "
+          f"visual input {tuple(X.shape[1:])}, policy input {model.in_dim}, "
+          f"{sum(p.numel() for p in model.parameters() if p.requires_grad):,} trainable weights, camera {camera_size} px")
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg["lr"])
+    meta = dict(method=method, encoder=args.encoder, head=args.head,
                 references=torch.as_tensor(refs["reference_features"]),
-                references_digest=C.references_digest(refs["reference_features"]),
+                references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
                 camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 
-    # 4. environments + live encoder for the rollout checks (checkpoint selection, paper Sec. V)
-    envs_by_object, encoder = {}, None
+    # 4. environments for the rollout checks (checkpoint selection, paper Sec. V)
+    envs_by_object, vit_cache = {}, {}
     if cfg["eval_rollouts"] > 0:
-        encoder = C.DVKEncoder(meta["backbone"], refs["reference_features"], meta["vit_image_size"])
         n_env = max(1, min(args.envs, cfg["eval_rollouts"]))
         envs_by_object = {n: [C.make_env(n, camera_size, render=True, seed=args.seed + i) for i in range(n_env)]
                           for n in names}
 
-    # 5. training loop: MSE (eq. 3); every eval_every epochs a rollout check, keep the best
+    # 5. training loop: eq. 3 (MSE) or the GMM's NLL; every eval_every epochs a rollout check, keep the best
     gen = torch.Generator().manual_seed(args.seed)
     log, best, t0 = [], None, time.time()
     bar = C.progress(range(1, cfg["epochs"] + 1), desc="epochs")
     for epoch in bar:
         losses = []
         for _ in range(cfg["steps"]):
-            idx = torch.randint(len(X), (cfg["batch"],), generator=gen)
-            loss = ((model(X[idx]) - Y[idx]) ** 2).sum(1).mean()                    # ||pi - a||^2
+            idx = minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
+            loss = model.loss(X[idx], S[idx], Y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             losses.append(loss.item())
         entry = dict(epoch=epoch, loss=float(np.mean(losses)), seconds=round(time.time() - t0, 2))
+        if not np.isfinite(entry["loss"]):
+            raise C.DVKError(f"the loss became {entry['loss']} at epoch {epoch}; lower the learning rate")
         check = envs_by_object and (epoch % cfg["eval_every"] == 0 or epoch == cfg["epochs"])
         if check:
-            entry["success"], entry["success_per_object"] = rollout_check(model, encoder, envs_by_object, cfg, args.seed)
+            entry["success"], entry["success_per_object"] = rollout_check(model, meta, vit_cache, envs_by_object,
+                                                                          cfg, args.seed)
         last_unchecked = not envs_by_object and epoch == cfg["epochs"]           # no rollouts: keep the last
         # >=: on a tie the later, longer-trained checkpoint wins
         if last_unchecked or check and (best is None or entry["success"] >= best["success"]):
@@ -199,16 +255,14 @@ def main():
     for envs in envs_by_object.values():
         for e in envs:
             e.close()
-    print(f"loss {log[0]['loss']:.4f} (epoch 1) -> {log[-1]['loss']:.4f} (epoch {len(log)}), "
-          f"{log[0]['loss'] / max(log[-1]['loss'], 1e-12):.1f}x lower, in {time.time() - t0:.0f} s; kept epoch "
-          f"{best['epoch']} (success {best.get('success', 'not rolled out')}) -> {run_dir / 'policy.pt'}")
+    print(f"loss {log[0]['loss']:.4f} (epoch 1) -> {log[-1]['loss']:.4f} (epoch {len(log)}) in "
+          f"{time.time() - t0:.0f} s; kept epoch {best['epoch']} (success {best.get('success', 'not rolled out')})"
+          f" -> {run_dir / 'policy.pt'}")
 
 
 def write_log(path: Path, log: list) -> None:
     """train_log.jsonl, rewritten whole and renamed into place after every epoch."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(e) + "\n" for e in log))
-    os.replace(tmp, path)
+    C.write_atomic(path, lambda tmp: Path(tmp).write_text("".join(json.dumps(e) + "\n" for e in log)))
 
 
 if __name__ == "__main__":

@@ -1,25 +1,31 @@
 """Stage 05 - closed-loop evaluation, the benchmark tables and plots (paper Sec. V "Evaluation", Sec. VI).
 
 For each object, R rollouts with the object's yaw swept evenly over 360 deg (paper: R = 50),
-closed loop: render -> ViT -> keypoints K(I) -> pi(s, K(I)) -> action, until the object is lifted
-10 cm (success) or the horizon ends. E environments run in lockstep, so each control step makes
-ONE batched ViT call for all of them (the ViT dominates the cost). Each seed is a policy trained
-with that seed (paper: 3 seeds); the table gives the per-object mean +- std over seeds, the train
-average and the out-of-distribution average, with the scripted expert's ceiling beside each object
-(results/expert_ceiling.json from `01_collect_demos.py --ceiling`). Presets:
+closed loop: render -> encoder (ViT -> keypoints K(I) for DVK) -> policy -> action, until the
+object is lifted 10 cm (success) or the horizon ends. E environments run in lockstep, so each
+control step makes ONE batched encoder call for all of them (the ViT dominates the cost). Each
+seed is a policy trained with that seed (paper: 3 seeds); a method's table gives the per-object
+mean +- std over seeds, the train average and the out-of-distribution average, with the scripted
+expert's ceiling beside each object (results/expert_ceiling.json from `01_collect_demos.py
+--ceiling`). After the methods asked for, every method evaluated on the benchmark so far is
+compared: paper Tables I-II (best bold, second italic), Table III (ablations minus DVK-MLP),
+Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objects). Presets:
     paper  R=50, horizon 200, seeds 0 1 2        cpu  R=10, horizon 200, seed 0
     tiny   R=2, horizon 30, seed 0, test objects Mug A + Kidcup (no GSO folder: listed as missing)
 
     python 05_evaluate.py --preset tiny --benchmark inter           # after 04 --preset tiny
     python 05_evaluate.py --preset cpu --benchmark inter            # the 3 training + 21 test objects
-    python 05_evaluate.py --preset paper --benchmark intra          # folds 0..3: runs/intra<k>_s<seed>
+    python 05_evaluate.py --preset cpu --methods scratch-mlp scratch-rnn cls-mlp clsgem-mlp
+    python 05_evaluate.py --preset paper --benchmark intra          # folds 0..3: runs/intra<k>_dvk-mlp_s<seed>
     python 05_evaluate.py --expert --objects "Mug D" --rollouts 50  # the scripted expert through this harness
     python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
 
-Reads runs/<benchmark>[<fold>]_s<seed>/policy.pt. Writes, after every object (a rerun skips finished
-objects; --force redoes them): results/<benchmark>.json (per object, per seed, per rollout: yaw,
-success, steps, error), results/<benchmark>.md (the table), results/<benchmark>_box.png (Fig. 5)
-and results/<benchmark>/<folder>_rollout.png + .gif (first rollout, keypoints drawn; Fig. 3).
+Reads runs/<benchmark>[<fold>]_<method>_s<seed>/policy.pt. Writes, after every object (a rerun skips
+finished objects; --force redoes them): results/<benchmark>_<method>.json (per object, per seed,
+per rollout: yaw, success, steps, error), .md (the table), _box.png and
+results/<benchmark>_<method>/<group>_<folder>_rollout.png + .gif (first rollout, keypoints drawn;
+Fig. 3); then results/<benchmark>_comparison.md, results/ablation.md, <benchmark>_delta.png (Fig. 4)
+and <benchmark>_box_all.png (Fig. 5).
 """
 from __future__ import annotations
 
@@ -51,6 +57,8 @@ def parse_args():
     p.add_argument("--envs", type=int, default=4, help="E: environments stepped in lockstep (one ViT call per step)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads; 1 is fastest when other jobs share "
                    "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
+    p.add_argument("--methods", nargs="+", default=["dvk-mlp"], help="method ids as 04 names its runs "
+                   "(<encoder>-<head>: dvk-mlp, scratch-mlp, scratch-rnn, cls-mlp, clsgem-mlp, dvk-mlp-M25m12, ...)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="folder of runs/<name>/policy.pt")
     p.add_argument("--references", type=Path, help="check the policies were trained on this references.npz")
     p.add_argument("--results", type=Path, default=Path("results"), help="output folder")
@@ -61,14 +69,15 @@ def parse_args():
     return p.parse_args()
 
 
-def groups_of(args, cfg) -> list[dict]:
-    """[{group, run (name without _s<seed>), test objects}] of the benchmark."""
+def groups_of(args, method) -> list[dict]:
+    """[{group, run (name without _s<seed>), test objects}] of the benchmark for one method."""
     if args.expert:
         return [dict(group="expert", run=None, test=[], train=args.objects or ["Mug D"])]
     if args.benchmark == "intra":
-        return [dict(group=f"fold{k}", run=f"intra{k}", test=C.INTRA_FOLDS[k]["test"]) for k in args.folds]
+        return [dict(group=f"fold{k}", run=f"intra{k}_{method}", fold=k, test=C.INTRA_FOLDS[k]["test"])
+                for k in args.folds]
     test = args.objects or (TINY_TEST if args.preset == "tiny" else C.INTER_TEST)
-    return [dict(group="inter", run="inter", test=test)]
+    return [dict(group="inter", run=f"inter_{method}", test=test)]
 
 
 def locate(name: str) -> tuple[str, str | None]:
@@ -88,9 +97,12 @@ def load_seed_policies(args, group, seeds):
     out = {}
     for s in seeds:
         path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
-        bench = f"--benchmark intra --fold {group['run'][5:]}" if group["run"].startswith("intra") else "--benchmark inter"
-        model, meta = C.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --seed {s}")
-        if args.references is not None:
+        bench = f"--benchmark intra --fold {group['fold']}" if "fold" in group else "--benchmark inter"
+        enc, head = group["run"].split("_", 1)[1].split("-")[:2]
+        enc = {k.replace("_", ""): k for k in C.ENCODERS}.get(enc, enc)
+        model, meta = C.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} "
+                                          f"--head {head} --seed {s}")
+        if args.references is not None and meta["encoder"] in C.VIT_STATES:
             refs = C.load_npz(args.references, "python 03_cluster_references.py")
             if (str(refs["backbone"]), C.references_digest(refs["reference_features"])) != (
                     meta["backbone"], meta["references_digest"]):
@@ -108,17 +120,13 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
     n_env = max(1, min(args.envs, cfg["rollouts"]))
     envs = [C.make_env(folder, size, render=not args.expert, seed=i) for i in range(n_env)]
     yaws, seeds, recorded, vit_s, t0, steps = C.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
-    encoders, loop_s = {}, 0.0
+    vit_cache, loop_s = {}, 0.0
     with C.progress(desc=bar_desc, unit="step") as bar:
         for s in (cfg["seeds"] if not args.expert else [0]):
             if args.expert:
                 policy = C.ExpertPolicy(envs)
             else:
-                model, meta = policies[s]
-                key = (meta["backbone"], meta["references_digest"], meta["vit_image_size"])
-                if key not in encoders:
-                    encoders[key] = C.DVKEncoder(meta["backbone"], meta["references"].numpy(), meta["vit_image_size"])
-                policy = C.DVKPolicy(model, encoders[key])
+                policy = C.make_live_policy(*policies[s], vit_cache)
             t_loop = time.time()
             rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar)
             loop_s += time.time() - t_loop
@@ -128,7 +136,7 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
             steps += sum(r.steps for r in rs)
     for e in envs:
         e.close()
-    vit_s = sum(e.seconds for e in encoders.values())
+    vit_s = sum(e.seconds for e in vit_cache.values())
     wall = time.time() - t0
     timing = dict(env_steps=steps, wall_s=round(wall, 2), loop_s=round(loop_s, 2), vit_s=round(vit_s, 2), envs=n_env,
                   steps_per_s=round(steps / loop_s, 3), vit_only_steps_per_s=round(steps / vit_s, 3) if vit_s else None)
@@ -152,55 +160,171 @@ def fmt(rates) -> str:
     return f"{100 * np.mean(rates):.1f} ± {100 * np.std(rates):.1f}"
 
 
+def role_averages(results: dict) -> dict:
+    """{role: per-seed mean success over that role's present objects (S,)} of one method's results."""
+    per = {}
+    for e in results["objects"].values():
+        if "missing" not in e:
+            per.setdefault(e["role"], []).append(per_seed_rates(e))
+    return {r: np.mean(v, axis=0) for r, v in per.items()}
+
+
+def object_label(e: dict) -> str:
+    return e["name"] + (f" ({e['group']})" if e["group"].startswith("fold") else "")
+
+
+def write_markdown(path: Path, lines: list) -> None:
+    C.write_atomic(path, lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+
+
 def write_table(path: Path, results: dict, ceiling: dict) -> None:
     """Markdown in the paper's format (Tables I-II): Train rows, Test rows, Train Avg., OOD Avg."""
-    col = "Scripted expert" if results["benchmark"] == "expert" else "DVK-MLP"
+    col = "Scripted expert" if results["benchmark"] == "expert" else C.method_label(results["method"])
     lines = [f"# {results['benchmark']} benchmark: {col}, preset {results['preset']}", "",
              f"Success rate (%) over {results['rollouts']} rollouts per object and seed (yaw swept over 360°), "
              f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}. "
              f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",
              "", f"| Split | Object | {col} | Expert ceiling |", "|---|---|---|---|"]
-    avgs = {}
     for role, label in (("train", "Train"), ("test", "Test")):
-        for key, e in results["objects"].items():
-            if e["role"] != role:
-                continue
-            if "missing" in e:
-                lines.append(f"| {label} | {e['name']} | missing ({e['missing']}) | {ceiling_cell(e['folder'], ceiling)} |")
-                continue
-            rates = per_seed_rates(e)
-            avgs.setdefault(role, []).append(rates)
-            lines.append(f"| {label} | {e['name']} | {fmt(rates)} | {ceiling_cell(e['folder'], ceiling)} |")
-    for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
-        if role in avgs:
-            lines.append(f"| {label} | ({len(avgs[role])} objects) | {fmt(np.mean(avgs[role], axis=0))} | |")
+        for e in results["objects"].values():
+            if e["role"] == role:
+                cell = f"missing ({e['missing']})" if "missing" in e else fmt(per_seed_rates(e))
+                lines.append(f"| {label} | {object_label(e)} | {cell} | {ceiling_cell(e['folder'], ceiling)} |")
+    n = {r: sum(e["role"] == r and "missing" not in e for e in results["objects"].values()) for r in ("train", "test")}
+    for role, avg in role_averages(results).items():
+        label = "Train Avg." if role == "train" else "Out-Of-Distribution Avg."
+        lines.append(f"| {label} | ({n[role]} objects) | {fmt(avg)} | |")
     missing = [e["name"] for e in results["objects"].values() if "missing" in e]
     lines += ["", f"Missing (not evaluated, not in the averages): {', '.join(missing) if missing else 'none'}.", ""]
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(path)
+    write_markdown(path, lines)
 
 
-def write_box_plot(path: Path, results: dict) -> None:
-    """Paper Fig. 5: the distribution of per-object success over the test objects."""
+def load_methods(out: Path, bench: str) -> dict:
+    """{method: results} of every method evaluated on `bench` in `out`, DVK-MLP first."""
+    found = {}
+    for p in sorted(out.glob(f"{bench}_*.json")):
+        r = json.loads(p.read_text())
+        if r.get("benchmark") == bench and "method" in r:
+            found[r["method"]] = r
+    return dict(sorted(found.items(), key=lambda kv: (kv[0] != "dvk-mlp", kv[0])))
+
+
+def is_ablation(method: str) -> bool:
+    return method.startswith(("cls", "dvk-mlp-M"))
+
+
+def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
+    """Paper Tables I-II (all methods side by side, highest **bold**, second *italic*), Table III
+    (ablations as differences to DVK), Fig. 4 (per-method deltas) and Fig. 5 (box plot)."""
+    runs = load_methods(out, bench)
+    if not runs:
+        return
+    methods = list(runs)
+    rows = {}                                         # key -> (role, label, folder, {method: rates|None})
+    for m, r in runs.items():
+        for key, e in r["objects"].items():
+            row = rows.setdefault(key, (e["role"], object_label(e), e["folder"], {}))
+            row[3][m] = None if "missing" in e else per_seed_rates(e)
+    avgs = {m: role_averages(r) for m, r in runs.items()}
+
+    def cells(values: dict) -> list:
+        means = sorted({round(100 * np.mean(v), 1) for v in values.values() if v is not None}, reverse=True)
+        out_ = []
+        for m in methods:
+            v = values.get(m, "n/a")
+            if v is None or isinstance(v, str):
+                out_.append("missing" if v is None else v)
+                continue
+            c, mu = fmt(v), round(100 * np.mean(v), 1)
+            out_.append(f"**{c}**" if mu == means[0] and len(values) > 1 else
+                        f"*{c}*" if len(means) > 1 and mu == means[1] else c)
+        return out_
+
+    lines = [f"# {bench} benchmark: all methods", "",
+             "Success rate (%), mean ± std over seeds; per method its own rollouts/seeds (listed below). "
+             "Per row the highest mean is **bold**, the second highest *italic*.", "",
+             "| Split | Object | " + " | ".join(C.method_label(m) for m in methods) + " | Expert ceiling |",
+             "|---|---|" + "---|" * (len(methods) + 1)]
+    for role, label in (("train", "Train"), ("test", "Test")):
+        for key, (r_, name, folder, values) in rows.items():
+            if r_ == role:
+                lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |")
+    for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
+        lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role) for m, a in avgs.items()})) + " | |")
+    lines += [""] + [f"- {C.method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}, "
+                     f"horizon {r['horizon']}" for m, r in runs.items()]
+    write_markdown(out / f"{bench}_comparison.md", lines)
+    write_ablation_table(out)
+    if "dvk-mlp" in avgs and len(methods) > 1:
+        write_delta_chart(out / f"{bench}_delta.png", bench, avgs)
+    write_box_plot(out / f"{bench}_box_all.png", runs, roles=("test",))
+    print("\n".join(lines))
+
+
+def write_ablation_table(out: Path) -> None:
+    """Paper Table III: each ablation's average success minus DVK-MLP's (percentage points), on
+    the benchmarks where both were evaluated."""
+    diffs = {}                                        # method -> {(bench, role): pp}
+    for bench in ("intra", "inter"):
+        avgs = {m: role_averages(r) for m, r in load_methods(out, bench).items()}
+        if "dvk-mlp" not in avgs:
+            continue
+        for m, a in avgs.items():
+            if is_ablation(m):
+                for role in ("train", "test"):
+                    if role in a and role in avgs["dvk-mlp"]:
+                        diffs.setdefault(m, {})[bench, role] = 100 * (np.mean(a[role]) - np.mean(avgs["dvk-mlp"][role]))
+    cols = [(b, r) for b in ("intra", "inter") for r in ("train", "test") if any((b, r) in d for d in diffs.values())]
+    lines = ["# Ablations (paper Table III): average success minus DVK-MLP's, percentage points", "",
+             "| Ablation | " + " | ".join(f"{b} {r}" for b, r in cols) + " |", "|---|" + "---|" * len(cols)]
+    lines += [f"| {C.method_label(m)} | " + " | ".join(f"{d[c]:+.1f}" if c in d else "" for c in cols) + " |"
+              for m, d in diffs.items()]
+    write_markdown(out / "ablation.md", lines if diffs else lines[:2] + ["No ablation evaluated beside DVK-MLP yet."])
+
+
+def write_delta_chart(path: Path, bench: str, avgs: dict) -> None:
+    """Paper Fig. 4: each method's train and out-of-distribution average relative to DVK-MLP."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = {r: [100 * per_seed_rates(e).mean() for e in results["objects"].values()
-                if e["role"] == r and "missing" not in e] for r in ("train", "test")}
-    fig, ax = plt.subplots(figsize=(4, 3.2))
-    cols = [(f"{r} ({len(v)})", v) for r, v in data.items() if v]
-    ax.boxplot([v for _, v in cols], tick_labels=[c for c, _ in cols])
-    for i, (_, v) in enumerate(cols):
-        ax.scatter(np.full(len(v), i + 1), v, s=10, alpha=0.6)
+    others = [m for m in avgs if m != "dvk-mlp"]
+    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * len(others), 3.2))
+    for j, (role, colour) in enumerate((("train", "tab:blue"), ("test", "tab:orange"))):
+        d = [100 * (np.mean(avgs[m].get(role, np.nan)) - np.mean(avgs["dvk-mlp"].get(role, np.nan))) for m in others]
+        ax.bar(np.arange(len(others)) + (j - 0.5) * 0.38, d, 0.38, color=colour,
+               label="train" if role == "train" else "out-of-distribution")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xticks(range(len(others)), [C.method_label(m) for m in others], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("success − DVK-MLP (pp)")
+    ax.set_title(f"{bench}: relative to DVK-MLP", fontsize=9)
+    ax.legend(fontsize=7)
+    C.save_figure_atomic(fig, path)
+
+
+def write_box_plot(path: Path, runs: dict, roles=("train", "test")) -> None:
+    """Paper Fig. 5: the distribution of per-object success (objects of `roles`) per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = []
+    for m, r in runs.items():
+        for role in roles:
+            v = [100 * per_seed_rates(e).mean() for e in r["objects"].values() if e["role"] == role and "missing" not in e]
+            if v:
+                label = C.method_label(m) if m != "expert" else "expert"
+                cols.append((f"{label}\n{role} ({len(v)})" if len(roles) > 1 else f"{label} ({len(v)})", v))
+    fig, ax = plt.subplots(figsize=(1.5 + 1.1 * len(cols), 3.2))
+    if cols:
+        ax.boxplot([v for _, v in cols], tick_labels=[c for c, _ in cols], whis=(5, 95))   # paper: 5th/95th
+        for i, (_, v) in enumerate(cols):
+            ax.scatter(np.full(len(v), i + 1), v, s=10, alpha=0.6)
+    ax.tick_params(axis="x", labelsize=7)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-5, 105)
-    ax.set_title(f"DVK-MLP, {results['benchmark']} ({results['preset']})", fontsize=9)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(path)
+    ax.set_title(f"{next(iter(runs.values()))['benchmark']} ({next(iter(runs.values()))['preset']})", fontsize=9)
+    C.save_figure_atomic(fig, path)
 
 
 def write_strip(stem: Path, rollout: C.Rollout, n: int = 8) -> None:
@@ -231,29 +355,16 @@ def write_strip(stem: Path, rollout: C.Rollout, n: int = 8) -> None:
         tmp.replace(stem.with_name(stem.name + suffix))
 
 
-def main():
-    # 1. settings
-    args = parse_args()
-    cfg = dict(EVAL[args.preset])
-    for k in ("rollouts", "horizon", "seeds"):
-        if getattr(args, k) is not None:
-            cfg[k] = getattr(args, k)
-    if args.expert:
-        cfg["seeds"] = [0]
-    if cfg["rollouts"] < 1 or cfg["horizon"] < 1 or args.envs < 1:
-        raise C.DVKError("--rollouts, --horizon and --envs must be >= 1")
-    out = C.ensure_writable_dir(args.results)
+def evaluate_method(args, cfg, method, out, ceiling) -> Path:
+    """Steps 2-4 for one method: its policies, R rollouts x S seeds per object (each object written
+    as soon as it is done; a rerun skips finished ones), its table, box plot and rollout strips."""
     bench = "expert" if args.expert else args.benchmark
-    json_path = out / f"{bench}.json"
-    ceiling_path = args.ceiling or out / "expert_ceiling.json"
-    ceiling = json.loads(ceiling_path.read_text()) if ceiling_path.exists() else {}
-    C.seed_everything(0)
-    torch.set_num_threads(args.threads)
+    stem = bench if args.expert else f"{bench}_{method}"
+    json_path = out / f"{stem}.json"
 
     # 2. the plan: groups (folds), their policies and objects; unknown names fail here
-    groups = groups_of(args, cfg)
     plan = []
-    for g in groups:
+    for g in groups_of(args, method):
         policies = {} if args.expert else load_seed_policies(args, g, cfg["seeds"])
         train = g.get("train") or ([] if args.no_train else next(iter(policies.values()))[1]["train_objects"])
         for role, names in (("train", train), ("test", g["test"])):
@@ -265,15 +376,16 @@ def main():
     if not same and results:
         print(f"{json_path}: made with other rollouts/horizon/seeds; starting it afresh")
     results = results if same and not args.force else {}
-    results.update(benchmark=bench, preset=args.preset, rollouts=cfg["rollouts"], horizon=cfg["horizon"],
-                   seeds=cfg["seeds"], objects=results.get("objects", {}))
-    strips = C.ensure_writable_dir(out / bench)
+    results.update(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
+                   rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
+                   objects=results.get("objects", {}))
+    strips = C.ensure_writable_dir(out / stem)
 
     # 3. per object: R rollouts x S seeds, written as soon as the object is done
     for group, role, name, folder, why, policies in plan:
         key = f"{group}/{folder}"
         if key in results["objects"] and "missing" not in results["objects"][key]:   # missing: look again
-            print(f"{key}: already evaluated, skipping (--force to redo)")
+            print(f"{stem} {key}: already evaluated, skipping (--force to redo)")
             continue
         entry = dict(name=C.display_name(folder), folder=folder, group=group, role=role)
         if why:
@@ -288,13 +400,40 @@ def main():
                   f"(ViT-only bound {t['vit_only_steps_per_s']} steps/s)")
         results["objects"][key] = entry
         C.save_json_atomic(json_path, results)
-        write_table(out / f"{bench}.md", results, ceiling)
+        write_table(out / f"{stem}.md", results, ceiling)
 
     # 4. the table and the box plot
-    write_table(out / f"{bench}.md", results, ceiling)
-    write_box_plot(out / f"{bench}_box.png", results)
-    print((out / f"{bench}.md").read_text())
-    print(f"wrote {json_path}, {out / f'{bench}.md'}, {out / f'{bench}_box.png'} and rollout strips in {strips}")
+    write_table(out / f"{stem}.md", results, ceiling)
+    write_box_plot(out / f"{stem}_box.png", {results["method"]: results})
+    print((out / f"{stem}.md").read_text())
+    print(f"wrote {json_path}, {out / f'{stem}.md'}, {out / f'{stem}_box.png'} and rollout strips in {strips}")
+    return json_path
+
+
+def main():
+    # 1. settings
+    args = parse_args()
+    cfg = dict(EVAL[args.preset])
+    for k in ("rollouts", "horizon", "seeds"):
+        if getattr(args, k) is not None:
+            cfg[k] = getattr(args, k)
+    if args.expert:
+        cfg["seeds"] = [0]
+    if cfg["rollouts"] < 1 or cfg["horizon"] < 1 or args.envs < 1:
+        raise C.DVKError("--rollouts, --horizon and --envs must be >= 1")
+    out = C.ensure_writable_dir(args.results)
+    ceiling_path = args.ceiling or out / "expert_ceiling.json"
+    ceiling = json.loads(ceiling_path.read_text()) if ceiling_path.exists() else {}
+    C.seed_everything(0)
+    torch.set_num_threads(args.threads)
+
+    # 2-4. each method: its policies through the closed loop, its table
+    for method in (["expert"] if args.expert else args.methods):
+        evaluate_method(args, cfg, method, out, ceiling)
+
+    # 5. all methods evaluated on this benchmark so far: comparison, ablations, Figs. 4-5
+    if not args.expert:
+        write_comparison(out, args.benchmark, ceiling)
 
 
 if __name__ == "__main__":

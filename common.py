@@ -110,7 +110,10 @@ def save_json_atomic(path: Path, obj) -> None:
 
 
 def save_figure_atomic(fig, path: Path, dpi: int = 110) -> None:
+    """PNG written atomically; the figure is closed."""
+    import matplotlib.pyplot as plt
     write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))
+    plt.close(fig)
 
 
 def load_npz(path: Path, what_to_run: str) -> dict:
@@ -1202,15 +1205,23 @@ def _frames_bar(total, enabled):  # (extract_features' `progress` argument shado
     return progress(total=total, unit="frame", desc="features", smoothing=0.1, disable=not enabled)
 
 
+def gem_pool(patches, p: float = 3.0, eps: float = 1e-6):
+    """Generalized-mean pooling of patch tokens (B x P x D -> B x D): (mean_i max(x_i, eps)^p)^(1/p);
+    p = 3 as in image retrieval; the [CLS]+GeM ablation of the paper (Sec. VI, Table III)."""
+    return patches.float().clamp_min(eps).pow(p).mean(1).pow(1.0 / p)
+
+
 def extract_features(model, images_uint8, image_size: int, batch_size=16, dtype=None,
-                     progress=True, mean=IMAGENET_MEAN, std=IMAGENET_STD):
-    """Keys and saliency of every frame.
+                     progress=True, mean=IMAGENET_MEAN, std=IMAGENET_STD, pooled=False):
+    """Keys and saliency of every frame (and, with pooled=True, the [CLS] token and GeM-pooled
+    patch tokens that the ablations feed to the policy instead of keypoints).
 
     images_uint8: T x H x W x 3 RGB uint8, resized (bilinear, antialiased) to image_size x image_size.
     dtype: compute dtype (default: the model's); torch.bfloat16 runs weights and inputs fully in
       bf16, which on CPU beats autocast. A model of another dtype is cast in place (nn.Module.to);
       better load it in the dtype wanted: load_vit(..., dtype=torch.bfloat16).
-    Returns keys float16 T x N x N x 384, saliency float16 T x N x N (N = image_size // patch).
+    Returns keys float16 T x N x N x 384, saliency float16 T x N x N (N = image_size // patch);
+    pooled=True adds cls float16 T x 384 and gem float16 T x 384.
     """
     images = np.asarray(images_uint8)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
@@ -1227,6 +1238,7 @@ def extract_features(model, images_uint8, image_size: int, batch_size=16, dtype=
     T = len(images)
     keys = np.empty((T, N, N, 384), np.float16)
     sal = np.empty((T, N, N), np.float16)
+    cls, gem = np.empty((T, 384), np.float16), np.empty((T, 384), np.float16)
     bar = _frames_bar(T, progress)
     for i in range(0, T, batch_size):
         x = torch.from_numpy(images[i:i + batch_size]).permute(0, 3, 1, 2).float() / 255  # B x 3 x H x W
@@ -1238,9 +1250,12 @@ def extract_features(model, images_uint8, image_size: int, batch_size=16, dtype=
         B = x.shape[0]
         keys[i:i + B] = f.keys.float().reshape(B, N, N, -1).numpy()     # B x N x N x 384
         sal[i:i + B] = f.saliency.float().reshape(B, N, N).numpy()      # B x N x N
+        if pooled:
+            cls[i:i + B] = f.cls.float().numpy()                          # B x 384
+            gem[i:i + B] = gem_pool(f.patches).numpy()                    # B x 384
         bar.update(B)
     bar.close()
-    return keys, sal
+    return (keys, sal, cls, gem) if pooled else (keys, sal)
 
 
 # --- K-Means (paper Sec. IV: M candidate clusters of the bag of J x N x N key descriptors) -------
@@ -1261,7 +1276,8 @@ def _fast_matmul_dtype():
     """bfloat16 if this CPU multiplies it faster than float32 (AMX / AVX512-BF16), else float32."""
     global _MATMUL_DTYPE
     if _MATMUL_DTYPE is None:
-        a, b = torch.randn(4096, 384), torch.randn(384, 128)
+        g = torch.Generator().manual_seed(0)        # its own generator: probing must not shift the global seed
+        a, b = torch.randn(4096, 384, generator=g), torch.randn(384, 128, generator=g)
         best = {}
         for dt in (torch.float32, torch.bfloat16):
             A, B = a.to(dt), b.to(dt)
@@ -1452,15 +1468,41 @@ def keypoints_from_keys(keys, reference_features, chunk: int = 256):
 
 
 # ---------------------------------------------------------------------------------------------
-# policy (paper Sec. IV "Policy Learning"), shared by 04_train_bc.py and 05_evaluate.py:
-#   input      the policy's state: DVK keypoints K(I) (2m numbers) + proprioception s, offline
-#              from stage-02 features or live from camera images
-#   heads      the MLP policy pi(s, K(I)) with its normalisation statistics inside
-#   policy.pt  save / load of everything evaluation needs
-#   harness    closed-loop rollouts of several environments in lockstep: one batched ViT call per
-#              control step; the scripted expert can stand in as the policy (harness check)
+# policy (paper Sec. IV "Policy Learning"; baselines and ablations Sec. V-VI), shared by 04 and 05:
+#   methods    a method = a visual encoder + a policy head ("dvk-mlp", "scratch-rnn", ...)
+#   encoders   frozen-ViT states that stage 02 computed once (dvk: K(I); cls; cls_gem) or image
+#              encoders that see pixels (robomimic: ResNet conv trunk + spatial softmax -> 64-d),
+#              trained from scratch or with a frozen pretrained trunk (SL, DINO, R3M, MAE ViTs)
+#   heads      the MLP of eq. 3, or robomimic's BC-RNN: LSTM -> 5-mode GMM on sequences of 10
+#   BCPolicy   encoder + head in one nn.Module, the input normalisation inside; policy.pt
+#   harness    closed-loop rollouts of several environments in lockstep: one batched encoder call
+#              per control step; the scripted expert can stand in as the policy (harness check)
 # ---------------------------------------------------------------------------------------------
-# --- policy input: K(I) + s ------------------------------------------------------------------
+# --- methods -----------------------------------------------------------------------------------
+
+VIT_STATES = {"dvk": "DVK", "cls": "[CLS]", "cls_gem": "[CLS]+GeM"}   # frozen ViT-S, stage-02 outputs
+IMAGE_ENCODERS = {"scratch": "Scratch", "sl": "SL", "dino": "DINO", "r3m": "R3M",     # see pixels
+                  "mvp": "MVP", "vc1": "VC-1", "soup": "Soup"}
+ENCODERS = {**VIT_STATES, **IMAGE_ENCODERS}
+HEADS = {"mlp": "MLP", "rnn": "RNN"}
+ACTION_DIM = 4                   # (dx, dy, dz, grip); PROPRIO_DIM = 9 above
+
+
+def method_id(encoder: str, head: str, M: int = M_CANDIDATES, m: int = M_KEEP) -> str:
+    """'dvk-mlp', 'scratch-rnn', ...; DVK with other M/m than the paper's default (Table III
+    ablation) gets them in its id: 'dvk-mlp-M25m12'."""
+    mid = f"{encoder.replace('_', '')}-{head}"
+    return mid + (f"-M{M}m{m}" if encoder == "dvk" and (M, m) != (M_CANDIDATES, M_KEEP) else "")
+
+
+def method_label(mid: str) -> str:
+    """'dvk-mlp' -> 'DVK-MLP', 'clsgem-mlp' -> '[CLS]+GeM-MLP', 'dvk-mlp-M25m12' -> 'DVK-MLP M=25/m=12'."""
+    enc, head, *mm = mid.split("-")
+    label = {k.replace("_", ""): v for k, v in ENCODERS.items()}.get(enc, enc) + "-" + HEADS.get(head, head)
+    if mm:
+        M, m = mm[0][1:].split("m")
+        label += f" M={M}/m={m}"
+    return label
 
 
 def references_digest(refs) -> str:
@@ -1469,90 +1511,434 @@ def references_digest(refs) -> str:
     return hashlib.sha1(a.tobytes()).hexdigest()[:12]
 
 
-def policy_input(keypoints, proprio) -> torch.Tensor:
-    """keypoints T x m x 2 in [-1, 1], proprio T x 9 -> the policy's input T x (2m + 9)."""
-    kp = torch.as_tensor(keypoints, dtype=torch.float32)
-    s = torch.as_tensor(proprio, dtype=torch.float32)
-    return torch.cat([kp.flatten(1), s], dim=1)
+# --- frozen-ViT states (DVK and the Table III embeddings) ---------------------------------------
 
 
-class DVKEncoder:
-    """Images -> K(I): the frozen ViT's last-block keys, then for each reference f_k the patch of
-    highest cosine similarity (keypoints_from_keys). One call = one batched ViT forward pass."""
+def vit_state_offline(kind: str, features: dict, references) -> torch.Tensor:
+    """The visual state of every demo frame from stage 02's saved outputs (no ViT call):
+    dvk: K(I), the m keypoints flattened (T x 2m); cls: T x 384; cls_gem: [CLS] ++ GeM, T x 768."""
+    if kind == "dvk":
+        return keypoints_from_keys(features["keys"], references).flatten(1)        # T x 2m
+    if "cls" not in features:
+        raise DVKError("these features lack the [CLS]/GeM outputs; re-run 02_extract_features.py --force")
+    cls = torch.as_tensor(np.asarray(features["cls"], np.float32))                # T x 384
+    return cls if kind == "cls" else torch.cat([cls, torch.as_tensor(np.asarray(features["gem"], np.float32))], 1)
 
-    name = "dvk"
 
-    def __init__(self, backbone: str, references, vit_image_size: int, weights=None, dtype=torch.bfloat16):
+class ViTStateEncoder:
+    """Images -> the same visual state live: ONE batched forward pass of the frozen ViT per call,
+    then K(I) (the patch most similar to each reference f_k), the [CLS] token or [CLS] ++ GeM."""
+
+    def __init__(self, kind: str, backbone: str, references, vit_image_size: int, weights=None,
+                 dtype=torch.bfloat16):
         self.model, self.info = load_vit(backbone, weights, dtype=dtype)
+        self.kind, self.image_size, self.dtype, self.seconds, self.calls = kind, vit_image_size, dtype, 0.0, 0
         self.references = torch.as_tensor(np.asarray(references, dtype=np.float32))   # m x 384
-        self.image_size, self.dtype, self.seconds, self.calls = vit_image_size, dtype, 0.0, 0
 
-    def __call__(self, images_uint8: np.ndarray) -> torch.Tensor:
+    def __call__(self, images_uint8: np.ndarray):
+        """B x H x W x 3 uint8 -> (state B x D, keypoints B x m x 2 or None)."""
         t = time.perf_counter()
-        keys, _ = extract_features(self.model, images_uint8, self.image_size, batch_size=len(images_uint8),
-                                     dtype=self.dtype, progress=False)             # B x N x N x 384
-        kp = keypoints_from_keys(keys, self.references)                          # B x m x 2
+        f = extract_features(self.model, images_uint8, self.image_size, batch_size=len(images_uint8),
+                             dtype=self.dtype, progress=False, pooled=self.kind != "dvk")
+        feats = dict(zip(("keys", "saliency", "cls", "gem"), f))
+        kp = keypoints_from_keys(feats["keys"], self.references) if self.kind == "dvk" else None  # B x m x 2
+        state = kp.flatten(1) if kp is not None else vit_state_offline(self.kind, feats, None)
         self.seconds += time.perf_counter() - t
         self.calls += 1
-        return kp
-
-    @staticmethod
-    def offline(features: dict, references) -> torch.Tensor:
-        """The same K(I) from stage 02's saved keys (T x N x N x 384): no ViT call."""
-        return keypoints_from_keys(features["keys"], references)                 # T x m x 2
+        return state, kp
 
 
-ENCODERS = {"dvk": DVKEncoder}     # a later issue adds image encoders (ResNet + spatial softmax)
+# --- image encoders (robomimic's VisualCore): ResNet trunk -> spatial softmax -> 64 -------------
+#
+# Pretrained baselines (paper Sec. V): SL, DINO and R3M (ResNet-50 trunks), MVP, VC-1 and Soup
+# (MAE ViT-B/16s), read from LOCAL files in their published formats (no download here). Layouts,
+# checked against the public code that reads each file:
+#   sl_resnet50    torchvision ResNet50_Weights.IMAGENET1K_V1: flat torchvision keys, fc.* dropped
+#   dino_resnet50  facebookresearch/dino hubconf.py: flat torchvision resnet50 keys, no fc
+#   r3m            facebookresearch/r3m: {'r3m': DataParallel state dict}, module.convnet.* (resnet50,
+#                  fc = Identity) + module.lang_enc/lang_rew.* (language head, dropped)
+#   mvp            ir413/mvp vit.py: checkpoint['model'], timm keys (head/decoder keys dropped)
+#   vc1            facebookresearch/eai-vc load_mae_encoder: checkpoint['model'], timm keys + MAE's
+#                  decoder_* / mask_token (dropped)
+#   soup           SudeepDasari/data4robotics load_vit: checkpoint['features'] or ['model'], as VC-1
+# All six take ImageNet mean/std on [0, 1] RGB at 224 x 224.
+
+# --- ResNet trunk in torchvision's key layout -------------------------------------------------
+
+class ResBlock(nn.Module):
+    """torchvision's BasicBlock (two 3x3) or Bottleneck (1x1, 3x3, 1x1 x4; stride on the 3x3, "v1.5")."""
+
+    def __init__(self, c_in, width, stride, bottleneck):
+        super().__init__()
+        if bottleneck:                      # (in, out, kernel, stride) per conv
+            convs = [(c_in, width, 1, 1), (width, width, 3, stride), (width, 4 * width, 1, 1)]
+        else:
+            convs = [(c_in, width, 3, stride), (width, width, 3, 1)]
+        for i, (a, b, k, s) in enumerate(convs, 1):     # conv1/bn1, conv2/bn2[, conv3/bn3]
+            setattr(self, f"conv{i}", nn.Conv2d(a, b, k, s, padding=k // 2, bias=False))
+            setattr(self, f"bn{i}", nn.BatchNorm2d(b))
+        self.n_conv, c_out = len(convs), convs[-1][1]
+        self.downsample = None
+        if stride != 1 or c_in != c_out:    # projection shortcut: downsample.0 (1x1 conv), .1 (BN)
+            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False),
+                                            nn.BatchNorm2d(c_out))
+
+    def forward(self, x):                                   # B x c_in x H x W
+        y = x
+        for i in range(1, self.n_conv + 1):
+            y = getattr(self, f"bn{i}")(getattr(self, f"conv{i}")(y))
+            if i < self.n_conv:
+                y = F.relu(y)
+        skip = x if self.downsample is None else self.downsample(x)
+        return F.relu(y + skip)                             # B x c_out x H/stride x W/stride
+
+
+class ResNet(nn.Module):
+    """ResNet-18 / -50 conv trunk (no avgpool, no fc) with torchvision's state-dict keys and init, so
+    it loads torchvision-layout weights strictly or trains from scratch (robomimic's ResNet18Conv).
+    forward: normalised B x 3 x H x W -> B x out_channels x H/32 x W/32 (ceil per stride-2 stage)."""
+
+    LAYOUTS = {18: (False, (2, 2, 2, 2)), 50: (True, (3, 4, 6, 3))}  # (bottleneck, blocks per layer)
+
+    def __init__(self, depth: int):
+        super().__init__()
+        if depth not in self.LAYOUTS:
+            raise ValueError(f"ResNet depth {depth} not supported; choose one of {sorted(self.LAYOUTS)}")
+        bottleneck, n_blocks = self.LAYOUTS[depth]
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        c = 64
+        for i, (n, width) in enumerate(zip(n_blocks, (64, 128, 256, 512)), 1):
+            blocks = []
+            for j in range(n):
+                blocks.append(ResBlock(c, width, 2 if (j == 0 and i > 1) else 1, bottleneck))
+                c = width * (4 if bottleneck else 1)
+            setattr(self, f"layer{i}", nn.Sequential(*blocks))
+        self.out_channels = c                               # 512 (ResNet-18) / 2048 (ResNet-50)
+        for m in self.modules():                            # torchvision's init
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x):                                   # B x 3 x 224 x 224
+        x = F.relu(self.bn1(self.conv1(x)))                 # B x 64 x 112 x 112
+        x = F.max_pool2d(x, 3, 2, padding=1)                # B x 64 x 56 x 56
+        x = self.layer2(self.layer1(x))                     # B x 256 x 28 x 28 (ResNet-50)
+        return self.layer4(self.layer3(x))                  # B x 2048 x 7 x 7
+
+
+# --- published checkpoints ----------------------------------------------------------------------
+# nest: the entry of the saved dict holding the state dict (first one present; () = flat file);
+# prefix: stripped from every key (a key without it stays, and so fails the strict load);
+# drop: key prefixes (before stripping) that are not part of the encoder.
+_MAE_DROP = ("decoder", "mask_token", "fc_norm.", "head.")
+PRETRAINED: dict[str, dict] = {
+    "sl_resnet50": dict(label="SL", arch="resnet50", file="resnet50-0676ba61.pth",
+                        url="https://download.pytorch.org/models/resnet50-0676ba61.pth",
+                        nest=(), prefix="", drop=("fc.",)),
+    "dino_resnet50": dict(label="DINO", arch="resnet50", file="dino_resnet50_pretrain.pth",
+                          url="https://dl.fbaipublicfiles.com/dino/dino_resnet50_pretrain/"
+                              "dino_resnet50_pretrain.pth",
+                          nest=(), prefix="", drop=("fc.",)),
+    # upstream's cache layout ~/.r3m/r3m_50/model.pt (Google Drive id from r3m/__init__.py)
+    "r3m": dict(label="R3M", arch="resnet50", file=os.path.join("r3m_50", "model.pt"),
+                url="https://drive.google.com/uc?id=1Xu0ssuG0N1zjZS54wmWzJ7-nb0-7XzbA",
+                nest=("r3m",), prefix="module.convnet.", drop=("module.lang_enc.", "module.lang_rew.")),
+    # file name as MVP's pretrain_dir layout (mvp/ppo/actor_critic.py); model_zoo 'vitb-mae-egosoup'
+    "mvp": dict(label="MVP", arch="vit_b16", file="mae_pretrain_egosoup_vit_base.pth",
+                url="https://berkeley.box.com/shared/static/0ckepd2ja3pi570z89ogd899cn387yut.pth",
+                nest=("model",), prefix="", drop=_MAE_DROP),
+    "vc1": dict(label="VC-1", arch="vit_b16", file="vc1_vitb.pth",
+                url="https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth",
+                nest=("model",), prefix="", drop=_MAE_DROP),
+    # inside the release zip as visual_features/vit_base/SOUP_1M_DH.pth (download_features.sh)
+    "soup": dict(label="Soup", arch="vit_b16", file="SOUP_1M_DH.pth",
+                 url="https://www.cs.cmu.edu/~data4robotics/release/features.zip",
+                 nest=("features", "model"), prefix="", drop=_MAE_DROP),
+}
+for _spec in PRETRAINED.values():
+    _spec.update(mean=IMAGENET_MEAN, std=IMAGENET_STD, image_size=224)
+
+
+def build_backbone(arch: str) -> nn.Module:
+    """The untrained encoder for an arch of PRETRAINED ('resnet50' or 'vit_b16')."""
+    if arch == "resnet50":
+        return ResNet(50)
+    # MAE/timm ViT-B/16: 14 x 14 grid at 224; off 224 the grid is resized bicubically to the target
+    # size (interp_offset=None), as MAE's interpolate_pos_embed and timm's resize_pos_embed do
+    return ViT(patch_size=16, pos_grid=14, layerscale=False, interp_offset=None,
+                      dim=768, depth=12, n_head=12, hidden=3072)
+
+
+def _encoder_state_dict(blob, spec: dict, path: str) -> dict:
+    """The published file's content -> state dict in our keys (a new plain dict: without torch's
+    _metadata, BatchNorm fills a missing num_batches_tracked, as in pre-0.4.1 files, with 0)."""
+    if spec["nest"]:
+        key = next((k for k in spec["nest"] if isinstance(blob, dict) and k in blob), None)
+        if key is None:
+            found = list(blob)[:5] if isinstance(blob, dict) else type(blob).__name__
+            raise DVKError(f"{path} has no {' or '.join(map(repr, spec['nest']))} entry (found {found})"
+                           f"; pass the published {os.path.basename(spec['file'])} from {spec['url']}")
+        blob = blob[key]
+    if not isinstance(blob, dict):
+        raise DVKError(f"{path} holds a {type(blob).__name__}, not a state dict; pass the published "
+                       f"{os.path.basename(spec['file'])} from {spec['url']}")
+    p = spec["prefix"]
+    return {k.removeprefix(p): (v.float() if torch.is_floating_point(v) else v)  # float32, as built
+            for k, v in blob.items() if not k.startswith(spec["drop"])}
+
+
+def load_pretrained(name: str, weights: str | None = None):
+    """Build the encoder for `name` (a key of PRETRAINED) and load its published weights strictly.
+
+    weights: a local copy of the published file; default $DVK_CACHE/<file> (cache_root()).
+    Returns (model: eval mode, frozen; info: name, label, arch, source, out_channels (ResNet: a
+    B x C x H/32 x W/32 map) or embed_dim (ViT: the final normed [CLS], B x 768), mean, std
+    (on [0, 1] RGB), image_size).
+    """
+    if name not in PRETRAINED:
+        raise DVKError(f"unknown pretrained encoder {name!r}; choose one of {', '.join(PRETRAINED)}")
+    spec = PRETRAINED[name]
+    default = os.path.join(cache_root(), spec["file"])
+    path = weights or default
+    if not os.path.isfile(path):
+        raise DVKError(f"{name} ({spec['label']}) needs {os.path.basename(spec['file'])}, not found at "
+                       f"{path}; download it from {spec['url']} elsewhere, then pass --weights PATH or "
+                       f"copy it to {default}")
+    # weights_only: every layout above is tensors in (nested) dicts, R3M's too: save_snapshot writes
+    # {'r3m': state_dict} (+ 'global_step': int), so no arbitrary unpickling is needed (not tried on
+    # the released files themselves, which cannot be downloaded here)
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise DVKError(f"cannot read {path} as a weights file ({type(e).__name__}); pass the published "
+                       f"{os.path.basename(spec['file'])} from {spec['url']}") from None
+    sd = _encoder_state_dict(blob, spec, path)
+    with torch.device("meta"):  # no storage, no random init (1.6 s for ViT-B): the file fills it all
+        model = build_backbone(spec["arch"])
+    try:
+        model.load_state_dict(sd, strict=True, assign=True)
+    except RuntimeError as e:
+        want, got = set(model.state_dict()), set(sd)
+        missing = sorted(k for k in want - got if not k.endswith("num_batches_tracked"))
+        unexpected = sorted(got - want)
+        detail = (f"missing keys {missing[:3]}, unexpected keys {unexpected[:3]}" if missing or unexpected
+                  else (str(e).splitlines()[1:] or [str(e)])[0].strip())  # a shape mismatch
+        raise DVKError(f"{path} does not fit {name} ({spec['label']}, {spec['arch']}): {detail}; pass the "
+                       f"published {os.path.basename(spec['file'])} from {spec['url']}") from None
+    model = model.eval().requires_grad_(False)
+    dim_key = "out_channels" if spec["arch"].startswith("resnet") else "embed_dim"
+    dim = model.out_channels if dim_key == "out_channels" else model.pos_embed.shape[-1]
+    info = {"name": name, "label": spec["label"], "arch": spec["arch"], "source": path, dim_key: dim,
+            "mean": spec["mean"], "std": spec["std"], "image_size": spec["image_size"]}
+    return model, info
+
+
+class SpatialSoftmax(nn.Module):
+    """Levine et al. 2016 as robomimic: a 1x1 conv to K maps, a softmax over each map's positions,
+    and its expected (x, y) in [-1, 1]: B x C x h x w -> B x K x 2."""
+
+    def __init__(self, in_channels: int, num_kp: int = 32):
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, num_kp, 1)
+
+    def forward(self, f):
+        B, _, h, w = f.shape
+        att = self.conv(f).flatten(2).softmax(-1)                               # B x K x h*w
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+        return torch.stack([(att * xs.flatten()).sum(-1), (att * ys.flatten()).sum(-1)], -1)  # B x K x 2
+
+
+def resize_images(images_uint8, size: int) -> torch.Tensor:
+    """T x H x W x 3 uint8 -> T x size x size x 3 uint8 (bilinear, antialiased), in chunks; the same
+    resize for the training set (04) and the live camera (05)."""
+    x = torch.as_tensor(np.asarray(images_uint8))
+    if x.shape[1:3] == (size, size):
+        return x
+    out = torch.empty(len(x), size, size, 3, dtype=torch.uint8)
+    for i in range(0, len(x), 512):
+        y = x[i:i + 512].permute(0, 3, 1, 2).float()
+        y = F.interpolate(y, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        out[i:i + 512] = y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
+    return out
+
+
+class ImageEncoder(nn.Module):
+    """Pixels -> a feature vector, robomimic's VisualCore: ResNet conv trunk -> SpatialSoftmax (32
+    keypoints) -> flatten -> Linear(64, 64). Frames are resized to 84 x 84 (robomimic's image size);
+    training takes a random 76 x 76 crop per image (robomimic's CropRandomizer, 76/84), evaluation
+    the centre crop. 'scratch' trains a ResNet-18 from random init; sl/dino/r3m freeze a pretrained
+    ResNet-50 trunk (paper Sec. V) and train the spatial softmax + linear; mvp/vc1/soup give the
+    frozen MAE ViT-B/16's [CLS] token at 224 px (what those papers use; no spatial softmax)."""
+
+    RESIZE = {k: 224 if k in ("mvp", "vc1", "soup") else 84 for k in IMAGE_ENCODERS}   # input side
+    PRETRAINED_NAME = {"sl": "sl_resnet50", "dino": "dino_resnet50", "r3m": "r3m", "mvp": "mvp", "vc1": "vc1",
+                       "soup": "soup"}
+
+    def __init__(self, kind: str, weights: str | None = None, load_weights: bool = True):
+        super().__init__()
+        self.kind = kind
+        if kind == "scratch":
+            self.trunk, info = ResNet(18), dict(mean=(0.0,) * 3, std=(1.0,) * 3)   # robomimic: [0, 1] input
+        elif load_weights:                           # building for training: the published weights
+            self.trunk, info = load_pretrained(self.PRETRAINED_NAME[kind], weights)
+        else:                                        # loading a policy.pt: its state dict holds the trunk
+            info = PRETRAINED[self.PRETRAINED_NAME[kind]]
+            self.trunk = build_backbone(info["arch"]).eval().requires_grad_(False)
+        self.register_buffer("mean", torch.tensor(info["mean"]).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(info["std"]).view(1, 3, 1, 1))
+        self.is_vit = isinstance(self.trunk, ViT)
+        self.resize, self.crop = self.RESIZE[kind], None if self.is_vit else 76
+        if self.is_vit:
+            self.pool, self.out_dim = nn.Identity(), self.trunk.cls_token.shape[-1]    # [CLS]: 768
+        else:
+            self.pool = nn.Sequential(SpatialSoftmax(self.trunk.out_channels, 32), nn.Flatten(), nn.Linear(64, 64))
+            self.out_dim = 64
+
+    def frozen_trunk(self) -> bool:
+        return self.kind != "scratch"
+
+    def forward(self, images_uint8):                 # B x 84 x 84 x 3 uint8 (B x 224 x 224 x 3 for ViTs)
+        x = images_uint8.permute(0, 3, 1, 2).float() / 255                     # B x 3 x S x S
+        if self.crop:
+            S, c = x.shape[-1], self.crop
+            if self.training:                        # an independent random crop per image
+                off = torch.randint(0, S - c + 1, (len(x), 2))
+                x = torch.stack([xi[:, i:i + c, j:j + c] for xi, (i, j) in zip(x, off.tolist())])
+            else:
+                o = (S - c) // 2
+                x = x[:, :, o:o + c, o:o + c]                                  # B x 3 x 76 x 76
+        x = (x - self.mean) / self.std
+        # bf16 autocast (weights and gradients stay fp32): ResNet-18 forward + backward on a batch of
+        # 32 runs ~1.8x faster on this CPU (tests/bench_vision.py --train)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=_fast_matmul_dtype() == torch.bfloat16):
+            if self.frozen_trunk():
+                with torch.no_grad():
+                    self.trunk.eval()                # frozen BN statistics too
+                    f = self.trunk(x)
+            else:
+                f = self.trunk(x)                    # B x 512 x 3 x 3 (ResNet-18 at 76 px)
+            return self.pool(f).float()              # B x 64 (B x 768 for ViTs)
 
 
 # --- heads -------------------------------------------------------------------------------------
 
 
-class MLPPolicy(nn.Module):
-    """pi(s, K(I)) -> a: an MLP on the standardised input; actions (dx, dy, dz, grip) come out
-    unnormalised (they already lie in [-1, 1]); the input mean/std are buffers of the module, so
-    they travel with the weights."""
+class MLPHead(nn.Module):
+    """pi(s, z) -> a (paper eq. 3): an MLP on the standardised input; actions (dx, dy, dz, grip)
+    come out unnormalised (they already lie in [-1, 1])."""
 
-    def __init__(self, in_dim: int, out_dim: int = 4, hidden=(1024, 1024)):
+    def __init__(self, in_dim: int, out_dim: int = ACTION_DIM, hidden=(1024, 1024)):
         super().__init__()
-        self.register_buffer("in_mean", torch.zeros(in_dim))
-        self.register_buffer("in_std", torch.ones(in_dim))
         layers, d = [], in_dim
         for h in hidden:
             layers += [nn.Linear(d, h), nn.ReLU()]
             d = h
         self.net = nn.Sequential(*layers, nn.Linear(d, out_dim))
 
-    def set_normalisation(self, x: torch.Tensor) -> None:
-        """Standardise with the training set's statistics (constant inputs keep std 1)."""
+    def loss(self, x, a):                            # B x in, B x 4: ||pi - a||^2 (eq. 3)
+        return ((self.net(x) - a) ** 2).sum(-1).mean()
+
+    def act(self, x, state=None):                    # B x in -> B x 4
+        return self.net(x), None
+
+
+class RNNGMMHead(nn.Module):
+    """robomimic's BC-RNN: an LSTM over sequences of L = 10 steps into a Gaussian mixture of
+    `modes` components (means tanh-squashed, std softplus + 0.01); trained by the negative
+    log-likelihood of the demonstrated actions. At evaluation robomimic's 'low-noise' sampling:
+    a component is drawn from the mixture weights and its mean is the action (std 1e-4)."""
+
+    def __init__(self, in_dim: int, out_dim: int = ACTION_DIM, hidden: int = 1000, layers: int = 2, modes: int = 5):
+        super().__init__()
+        self.lstm = nn.LSTM(in_dim, hidden, layers, batch_first=True)
+        self.out = nn.Linear(hidden, modes * (2 * out_dim + 1))
+        self.modes, self.out_dim = modes, out_dim
+
+    def distribution(self, x, state=None, low_noise=False):
+        """x: B x L x in -> (GMM over B x L x 4 actions, LSTM state)."""
+        h, state = self.lstm(x, state)                                           # B x L x hidden
+        K, A = self.modes, self.out_dim
+        o = self.out(h)
+        means = torch.tanh(o[..., :K * A].unflatten(-1, (K, A)))                 # B x L x K x 4
+        std = F.softplus(o[..., K * A:2 * K * A].unflatten(-1, (K, A))) + 0.01
+        if low_noise:
+            std = torch.full_like(std, 1e-4)
+        logits = o[..., 2 * K * A:]                                              # B x L x K
+        comp = torch.distributions.Independent(torch.distributions.Normal(means, std), 1)
+        return torch.distributions.MixtureSameFamily(torch.distributions.Categorical(logits=logits), comp), state
+
+    def loss(self, x, a):                            # B x L x in, B x L x 4: -log p(a)
+        return -self.distribution(x)[0].log_prob(a).mean()
+
+    def act(self, x, state=None):                    # B x in, LSTM state -> B x 4, state
+        d, state = self.distribution(x.unsqueeze(1), state, low_noise=True)
+        return d.sample()[:, 0].clamp(-1, 1), state
+
+
+# --- the policy: encoder + head, normalisation inside; policy.pt --------------------------------
+
+
+class BCPolicy(nn.Module):
+    """obs (B[ x L] x D frozen-ViT state, or B[ x L] x S x S x 3 uint8 images) + proprio B[ x L] x 9
+    -> actions. spec: encoder, head, state_dim (frozen-ViT states), hidden (MLP widths),
+    rnn_hidden, rnn_layers, gmm_modes, seq_len; `weights` (pretrained trunks) is only read when
+    the policy is first built for training."""
+
+    def __init__(self, spec: dict, load_weights: bool = False):
+        super().__init__()
+        self.spec = spec
+        enc = spec["encoder"]
+        self.image_encoder = ImageEncoder(enc, spec.get("weights"), load_weights) if enc in IMAGE_ENCODERS else None
+        z = self.image_encoder.out_dim if self.image_encoder is not None else spec["state_dim"]
+        self.in_dim = z + PROPRIO_DIM
+        self.register_buffer("in_mean", torch.zeros(self.in_dim))
+        self.register_buffer("in_std", torch.ones(self.in_dim))
+        if spec["head"] == "mlp":
+            self.head = MLPHead(self.in_dim, ACTION_DIM, tuple(spec["hidden"]))
+        else:
+            self.head = RNNGMMHead(self.in_dim, ACTION_DIM, spec["rnn_hidden"], spec["rnn_layers"], spec["gmm_modes"])
+
+    def set_normalisation(self, states, proprio) -> None:
+        """Standardise the input with the training set's statistics (constant inputs keep std 1);
+        a learned image feature has no fixed statistics, so only proprio is standardised then."""
+        x = proprio if self.image_encoder is not None else torch.cat([states, proprio], -1)
+        x = x.reshape(-1, x.shape[-1])
         std = x.std(0)
-        self.in_mean.copy_(x.mean(0))
-        self.in_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        self.in_mean[-x.shape[1]:] = x.mean(0)
+        self.in_std[-x.shape[1]:] = torch.where(std > 1e-6, std, torch.ones_like(std))
 
-    def forward(self, x):                                   # B x in_dim -> B x 4
-        return self.net((x - self.in_mean) / self.in_std)
+    def inputs(self, obs, proprio):
+        """B[ x L] x ... -> standardised B[ x L] x (z + 9)."""
+        if self.image_encoder is not None:
+            lead = obs.shape[:-3]
+            obs = self.image_encoder(obs.reshape(-1, *obs.shape[-3:])).reshape(*lead, -1)
+        return (torch.cat([obs.float(), proprio.float()], -1) - self.in_mean) / self.in_std
+
+    def loss(self, obs, proprio, actions):
+        return self.head.loss(self.inputs(obs, proprio), actions)
+
+    def act(self, obs, proprio, state=None):
+        return self.head.act(self.inputs(obs, proprio), state)
 
 
-HEADS = {"mlp": MLPPolicy}
-
-
-# --- policy.pt -------------------------------------------------------------------------------
-
-
-def save_policy(path: Path, model: nn.Module, meta: dict) -> None:
-    """weights + meta (head, hidden, in_dim, references m x 384, backbone, vit_image_size,
+def save_policy(path: Path, model: BCPolicy, meta: dict) -> None:
+    """weights + spec + meta (in_dim, references m x 384, backbone, vit_image_size,
     camera_image_size, config, ...) in one torch file, written atomically."""
-    write_atomic(path, lambda tmp: torch.save({"state_dict": model.state_dict(), **meta}, tmp))
+    write_atomic(path, lambda tmp: torch.save({"state_dict": model.state_dict(), "spec": model.spec,
+                                               "in_dim": model.in_dim, **meta}, tmp))
 
 
 def load_policy(path: Path, what_to_run: str):
-    """(model in eval mode, meta dict); a missing file names the command that makes it."""
+    """(BCPolicy in eval mode, meta dict); a missing file names the command that makes it."""
     path = Path(path)
     if not path.exists():
         raise DVKError(f"{path} not found; train a policy first: `{what_to_run}`")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-        model = HEADS[blob["head"]](blob["in_dim"], 4, tuple(blob["hidden"]))
+        model = BCPolicy(blob["spec"])
         model.load_state_dict(blob["state_dict"])
     except Exception as e:
         raise DVKError(f"{path} is not a policy written by 04_train_bc.py ({type(e).__name__}); retrain it")
@@ -1572,16 +1958,20 @@ class Rollout:
     keypoints: list = field(default_factory=list)   # recorded rollouts: m x 2 per step
 
 
-class DVKPolicy:
-    """The trained policy in the loop: images of all active envs -> ONE batched ViT call -> K(I)
-    -> MLP -> actions."""
+class LivePolicy:
+    """A trained BCPolicy in the loop: the camera images of all active envs -> ONE batched encoder
+    call (the frozen ViT for dvk/cls/cls_gem, resize for image encoders) -> the head -> actions.
+    The RNN head keeps an LSTM state per env slot and, as robomimic's rollouts, restarts it every
+    seq_len steps (it was trained on windows of seq_len steps from a zero state)."""
     needs_images = True
 
-    def __init__(self, model, encoder: DVKEncoder):
-        self.model, self.encoder = model, encoder
+    def __init__(self, model: BCPolicy, meta: dict, vit: ViTStateEncoder | None = None):
+        self.model, self.vit, self.seq_len = model, vit, model.spec.get("seq_len", 0)
+        self.resize = model.image_encoder.resize if model.image_encoder is not None else None
+        self.state, self.count = {}, {}
 
     def reset(self, slot, env, yaw):
-        pass
+        self.state[slot], self.count[slot] = None, 0
 
     def begin(self, slot, env, obs):
         pass
@@ -1589,14 +1979,45 @@ class DVKPolicy:
     @torch.inference_mode()
     def act(self, obs_list, slots):
         images = np.stack([image_from_obs(o) for o in obs_list])                 # B x H x W x 3
-        kp = self.encoder(images)                                                  # B x m x 2
-        s = np.stack([proprio_from_obs(o) for o in obs_list])                    # B x 9
-        a = self.model(policy_input(kp, s)).clamp(-1, 1)                           # B x 4
+        if self.vit is not None:
+            obs, kp = self.vit(images)                                            # B x D, B x m x 2
+        else:
+            obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
+        s = torch.as_tensor(np.stack([proprio_from_obs(o) for o in obs_list]))  # B x 9
+        if self.seq_len:                                                          # LSTM state per slot
+            for i in slots:
+                if self.count[i] % self.seq_len == 0:
+                    self.state[i] = None
+                self.count[i] += 1
+            hidden = self.model.head.lstm.hidden_size
+            zeros = torch.zeros(self.model.head.lstm.num_layers, 1, hidden)
+            hs = [self.state[i] or (zeros, zeros) for i in slots]
+            state = (torch.cat([h for h, _ in hs], 1), torch.cat([c for _, c in hs], 1))
+            a, (h, c) = self.model.act(obs, s, state)
+            for j, i in enumerate(slots):
+                self.state[i] = (h[:, j:j + 1], c[:, j:j + 1])
+        else:
+            a, _ = self.model.act(obs, s)                                         # B x 4
+        a = a.clamp(-1, 1)
         # robosuite's Panda gripper moves by 0.2 * sign(grip) every step, so any small non-zero
         # regression output would drift it shut (or open) on the way to the object; the expert's
         # grip commands are -1 / 0 / +1, and so are the policy's after rounding.
         a[:, 3] = a[:, 3].round()
-        return a.numpy(), kp.numpy()
+        return a.numpy(), None if kp is None else kp.numpy()
+
+
+def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None) -> LivePolicy:
+    """The LivePolicy of a loaded policy.pt; frozen-ViT encoders are shared through `cache`
+    (one ViT in memory for every seed/method with the same backbone and references)."""
+    vit = None
+    if model.spec["encoder"] in VIT_STATES:
+        key = (model.spec["encoder"], meta["backbone"], meta["references_digest"], meta["vit_image_size"])
+        cache = {} if cache is None else cache
+        if key not in cache:
+            cache[key] = ViTStateEncoder(model.spec["encoder"], meta["backbone"], meta["references"].numpy(),
+                                         meta["vit_image_size"])
+        vit = cache[key]
+    return LivePolicy(model, meta, vit)
 
 
 class ExpertPolicy:

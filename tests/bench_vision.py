@@ -2,6 +2,7 @@
 
     python tests/bench_vision.py                      # both parts
     python tests/bench_vision.py --skip-extract --faiss-python /tmp/faissvenv/bin/python
+    python tests/bench_vision.py --train --skip-extract --skip-kmeans   # image-encoder training step
 
 faiss is no project dependency: pass the python of a separate venv that has faiss-cpu.
 """
@@ -121,6 +122,28 @@ def bench_kmeans(n, d, k, iters, centres, threads, faiss_python, repeats=2):
     return out
 
 
+def bench_train(batch, repeats):
+    """One Adam step of the Scratch encoder (ResNet-18 + spatial softmax, 84 px frames, 76 crops)
+    + a linear head, fp32 vs bf16 autocast (what common.ImageEncoder picks on a CPU with fast bf16)."""
+    import common as C
+    images = torch.randint(0, 256, (batch, 84, 84, 3), dtype=torch.uint8)
+    for name, dt in (("fp32", torch.float32), ("bf16 autocast", torch.bfloat16)):
+        C._MATMUL_DTYPE = dt                                 # force the choice ImageEncoder makes
+        torch.manual_seed(0)
+        enc, head = C.ImageEncoder("scratch").train(), torch.nn.Linear(64, 4)
+        opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=1e-3)
+        times = []
+        for _ in range(repeats + 1):                         # the first step is a warm-up
+            t = time.perf_counter()
+            loss = head(enc(images)).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            times.append(time.perf_counter() - t)
+        print(f"train step, batch {batch}, {name}: {1000 * np.median(times[1:]):.0f} ms (median of {repeats})")
+    C._MATMUL_DTYPE = None
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
@@ -133,10 +156,14 @@ if __name__ == "__main__":
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--skip-extract", action="store_true")
     ap.add_argument("--skip-kmeans", action="store_true")
+    ap.add_argument("--train", action="store_true", help="also time an image-encoder training step")
+    ap.add_argument("--batch", type=int, default=32, help="--train: batch size (cpu preset: 32)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if not a.skip_extract:
         bench_extract(a.frames, a.threads)
+    if a.train:
+        bench_train(a.batch, a.repeats + 3)
     if not a.skip_kmeans:
         bench_kmeans(a.n, 384, a.k, a.iters, a.centres, a.threads, a.faiss_python, a.repeats)
     sys.exit(0)

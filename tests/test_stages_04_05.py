@@ -1,6 +1,6 @@
 """Stages 04-05: BC training, the closed-loop harness, the benchmark outputs and the user errors.
 
-The chain 01 -> 05 runs once at --preset tiny into a temporary folder (module fixture `chain`).
+The chain 01 -> 05 runs once at --preset tiny into a temporary folder (session fixture `chain`, conftest.py).
 """
 import json
 import re
@@ -11,16 +11,9 @@ import numpy as np
 import pytest
 
 import common as C
+from conftest import run_script as run
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
-
-
-def run(script, *args, ok=True):
-    r = subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT, capture_output=True,
-                       text=True, timeout=900)
-    if ok:
-        assert r.returncode == 0, f"{script} failed:\n{r.stdout[-1500:]}\n{r.stderr[-3000:]}"
-    return r
 
 
 def assert_user_error(r, *words):
@@ -31,48 +24,32 @@ def assert_user_error(r, *words):
         assert w in last, last
 
 
-@pytest.fixture(scope="module")
-def chain(tiny_demos, tmp_path_factory):
-    """The README's tiny benchmark command, stage by stage, into a temporary folder."""
-    demos, _ = tiny_demos
-    t = tmp_path_factory.mktemp("chain")
-    feats, runs, res = t / "features", t / "runs", t / "results"
-    run("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", feats)
-    run("03_cluster_references.py", "--preset", "tiny", "--features", feats, "--demos", demos,
-        "--out", feats / "references.npz")
-    run("01_collect_demos.py", "--ceiling", "--preset", "tiny", "--ceiling-yaws", 2, "--results", res)
-    train = run("04_train_bc.py", "--preset", "tiny", "--demos", demos, "--features", feats,
-                "--references", feats / "references.npz", "--runs", runs)
-    ev = run("05_evaluate.py", "--preset", "tiny", "--runs", runs, "--results", res,
-             "--references", feats / "references.npz")
-    return dict(demos=demos, features=feats, runs=runs, results=res, train=train, eval=ev)
-
-
 def test_bc_loss_goes_down(chain):
     """Tiny run (20 epochs x 25 Adam steps on 2 x 2 demos): the MSE of eq. 3 drops >= 10x
     (measured 66x: 0.19 -> 0.003)."""
-    log = [json.loads(l) for l in (chain["runs"] / "inter_s0" / "train_log.jsonl").read_text().splitlines()]
+    log = [json.loads(l) for l in (chain["runs"] / "inter_dvk-mlp_s0" / "train_log.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in log] == list(range(1, 21))
     assert log[0]["loss"] / log[-1]["loss"] >= 10, (log[0]["loss"], log[-1]["loss"])
     assert "success" in log[-1] and 0.0 <= log[-1]["success"] <= 1.0          # the rollout check ran
 
 
 def test_policy_file_holds_what_evaluation_needs(chain):
-    model, meta = C.load_policy(chain["runs"] / "inter_s0" / "policy.pt", "04")
+    model, meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
     refs = np.load(chain["features"] / "references.npz")
     assert meta["backbone"] == str(refs["backbone"]) and meta["vit_image_size"] == 112
     assert meta["camera_image_size"] == 96 and meta["in_dim"] == 2 * len(refs["reference_features"]) + 9
     assert np.allclose(meta["references"].numpy(), refs["reference_features"])
     assert meta["train_objects"] == ["Room_Essentials_Mug_White_Yellow", "Craftsman_Grip_Screwdriver_Phillips_Cushion"]
     assert float(model.in_std.min()) > 0 and meta["config"]["epochs"] == 20
+    assert meta["method"] == "dvk-mlp" and model.spec["encoder"] == "dvk" and model.spec["state_dim"] == meta["in_dim"] - 9
 
 
 def test_tiny_benchmark_outputs_and_json_matches_table(chain):
     res = chain["results"]
-    data = json.loads((res / "inter.json").read_text())
-    table = (res / "inter.md").read_text()
-    assert (res / "inter_box.png").stat().st_size > 1000
-    strips = sorted(p.name for p in (res / "inter").iterdir())
+    data = json.loads((res / "inter_dvk-mlp.json").read_text())
+    table = (res / "inter_dvk-mlp.md").read_text()
+    assert (res / "inter_dvk-mlp_box.png").stat().st_size > 1000
+    strips = sorted(p.name for p in (res / "inter_dvk-mlp").iterdir())
     assert len([s for s in strips if s.endswith(".gif")]) == 3 and len([s for s in strips if s.endswith(".png")]) == 3
     ceiling = json.loads((res / "expert_ceiling.json").read_text())
     rows = {}

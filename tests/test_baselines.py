@@ -1,0 +1,175 @@
+"""Baselines and ablations (paper Sec. V-VI): encoder output sizes, the spatial softmax, the GMM
+head, the RNN's per-env state, a tiny training run of every method, a closed-loop evaluation of the
+image baselines, the comparison / ablation tables, and missing pretrained weights."""
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import common as C
+from conftest import ROOT, run_script as run
+
+METHODS = [("dvk", "mlp"), ("cls", "mlp"), ("cls_gem", "mlp"), ("scratch", "mlp"), ("scratch", "rnn")]
+
+
+def stage05():
+    spec = importlib.util.spec_from_file_location("stage05", ROOT / "05_evaluate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def trained(chain):
+    """Every method trained at --preset tiny on the chain's demos (no rollout checks): {id: log}."""
+    logs = {}
+    for enc, head in METHODS:
+        mid = C.method_id(enc, head)
+        if mid != "dvk-mlp":                         # the chain trained DVK-MLP (with its rollout check)
+            run("04_train_bc.py", "--preset", "tiny", "--encoder", enc, "--head", head, "--demos", chain["demos"],
+                "--features", chain["features"], "--references", chain["features"] / "references.npz",
+                "--runs", chain["runs"], "--eval-rollouts", 0)
+        path = chain["runs"] / f"inter_{mid}_s0" / "train_log.jsonl"
+        logs[mid] = [json.loads(line)["loss"] for line in path.read_text().splitlines()]
+    return logs
+
+
+def test_encoders_give_the_stated_sizes(chain):
+    feats = dict(np.load(chain["features"] / "Room_Essentials_Mug_White_Yellow.npz"))
+    refs = np.load(chain["features"] / "references.npz")["reference_features"]            # m x 384
+    T = len(feats["keys"])
+    assert C.vit_state_offline("dvk", feats, refs).shape == (T, 2 * len(refs))
+    assert C.vit_state_offline("cls", feats, refs).shape == (T, 384)
+    assert C.vit_state_offline("cls_gem", feats, refs).shape == (T, 768)
+    images = torch.randint(0, 256, (3, 84, 84, 3), dtype=torch.uint8)
+    enc = C.ImageEncoder("scratch")
+    assert enc.trunk(torch.rand(3, 3, 76, 76)).shape == (3, 512, 3, 3)      # robomimic's 84 -> 76 crop
+    assert enc.train()(images).shape == (3, 64) and enc.eval()(images).shape == (3, 64)
+    sl = C.ImageEncoder("sl", load_weights=False).eval()                     # architecture of a policy.pt
+    assert sl.trunk.out_channels == 2048 and sl(images[:1]).shape == (1, 64)
+    mvp = C.ImageEncoder("mvp", load_weights=False).eval()
+    assert mvp.resize == 224 and mvp(torch.zeros(1, 224, 224, 3, dtype=torch.uint8)).shape == (1, 768)
+
+
+def test_live_vit_state_equals_the_saved_one(chain):
+    """05's live [CLS]+GeM (one batched ViT call) = 04's, read from stage 02's file."""
+    demo = np.load(chain["demos"] / "Room_Essentials_Mug_White_Yellow.npz")
+    feats = dict(np.load(chain["features"] / "Room_Essentials_Mug_White_Yellow.npz"))
+    refs = np.load(chain["features"] / "references.npz")
+    live = C.ViTStateEncoder("cls_gem", str(refs["backbone"]), refs["reference_features"], int(refs["image_size"]))
+    state, kp = live(demo["images"][:5])
+    saved = C.vit_state_offline("cls_gem", feats, None)[:5]
+    assert kp is None and state.shape == (5, 768)
+    assert torch.nn.functional.cosine_similarity(state, saved).min() > 0.999
+
+
+def test_spatial_softmax_finds_the_planted_peak():
+    """Keypoint k reads channel k (1x1 conv = identity); a spike in channel 0 at row 2, col 4 of a
+    3 x 5 map and in channel 1 at row 0, col 0 -> expected (x, y) = (1, 1) and (-1, -1)."""
+    ss = C.SpatialSoftmax(2, num_kp=2)
+    with torch.no_grad():
+        ss.conv.weight.copy_(torch.eye(2).view(2, 2, 1, 1))
+        ss.conv.bias.zero_()
+    f = torch.zeros(1, 2, 3, 5)
+    f[0, 0, 2, 4] = f[0, 1, 0, 0] = 50.0
+    assert torch.allclose(ss(f), torch.tensor([[[1.0, 1.0], [-1.0, -1.0]]]), atol=1e-6)
+
+
+def test_gmm_head_learns_two_modes_and_samples_in_range():
+    """Demonstrations that go +0.5 or -0.5 from the same state (a bimodal expert): an MSE head would
+    average them to 0; the GMM keeps both. Its log-likelihood is finite and its low-noise samples
+    lie in [-1, 1], split between the two modes."""
+    torch.manual_seed(0)
+    head = C.RNNGMMHead(in_dim=3, out_dim=2, hidden=16, layers=2, modes=5)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    x = torch.ones(64, 4, 3)                                                   # B x L x in
+    for _ in range(300):
+        a = torch.where(torch.rand(64, 4, 1) < 0.5, 0.5, -0.5).expand(64, 4, 2)
+        loss = head.loss(x, a)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    d, _ = head.distribution(x[:1])
+    assert torch.isfinite(d.log_prob(torch.tensor([[[1.0, -1.0]] * 4]))).all()
+    assert d.log_prob(torch.full((1, 4, 2), 0.5)).mean() > d.log_prob(torch.zeros(1, 4, 2)).mean() + 5
+    samples = torch.cat([head.act(x[:, 0])[0] for _ in range(8)])                # 512 x 2
+    assert samples.abs().max() <= 1
+    near = (samples[:, 0] - 0.5).abs() < 0.1
+    assert ((samples[:, 0] + 0.5).abs() < 0.1).logical_or(near).float().mean() > 0.95
+    assert 0.3 < near.float().mean() < 0.7
+
+
+def test_rnn_policy_restarts_its_state_every_sequence_and_per_env():
+    """LivePolicy keeps one LSTM state per env slot and restarts it every seq_len steps (trained on
+    windows of seq_len from a zero state): step seq_len + 1 acts as step 1 on the same inputs, and
+    another slot's steps do not disturb it."""
+    spec = dict(encoder="scratch", head="rnn", hidden=[], rnn_hidden=16, rnn_layers=2, gmm_modes=5, seq_len=3)
+    policy = C.LivePolicy(C.BCPolicy(spec).eval(), {})
+    rng = np.random.default_rng(0)
+    obs = [dict(dvk_cam_image=rng.integers(0, 256, (96, 96, 3), dtype=np.uint8), robot0_eef_pos=rng.normal(size=3),
+                robot0_eef_quat=rng.normal(size=4), robot0_gripper_qpos=rng.normal(size=2)) for _ in range(4)]
+    for slot in (0, 1):
+        policy.reset(slot, None, 0.0)
+    acts = []
+    for t in range(4):
+        torch.manual_seed(1)                           # the GMM draws its component: same draw each step
+        acts.append(policy.act([obs[t % 3]], [0])[0][0])
+        policy.act([obs[3]], [1])                      # slot 1 steps in between
+    assert np.allclose(acts[3], acts[0]) and not np.allclose(acts[1], acts[0], atol=1e-5)
+
+
+def test_tiny_training_of_every_method_lowers_its_loss(trained):
+    """--preset tiny: MSE of the feature-state MLPs >= 10x down (measured 30-66x); Scratch-MLP (20
+    Adam steps of a ResNet-18) >= 1.5x (measured 2.2x); Scratch-RNN's GMM NLL >= 0.5 nats down
+    (measured 2.6 -> 1.0)."""
+    for mid in ("dvk-mlp", "cls-mlp", "clsgem-mlp"):
+        assert trained[mid][0] / trained[mid][-1] >= 10, (mid, trained[mid])
+    assert trained["scratch-mlp"][0] / trained["scratch-mlp"][-1] >= 1.5, trained["scratch-mlp"]
+    assert trained["scratch-rnn"][0] - trained["scratch-rnn"][-1] >= 0.5, trained["scratch-rnn"]
+
+
+def test_baselines_evaluate_closed_loop_and_join_the_comparison(chain, trained):
+    res = chain["results"]
+    run("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", res, "--methods",
+        "scratch-rnn", "clsgem-mlp", "--rollouts", 1, "--horizon", 12, "--no-train")
+    for mid in ("scratch-rnn", "clsgem-mlp"):
+        data = json.loads((res / f"inter_{mid}.json").read_text())
+        rollouts = data["objects"]["inter/ACE_Coffee_Mug_Kristen_16_oz_cup"]["seeds"]["0"]
+        assert len(rollouts) == 1 and rollouts[0]["steps"] == 12 and "error" not in rollouts[0]
+    table = (res / "inter_comparison.md").read_text()
+    assert "| Split | Object | DVK-MLP | [CLS]+GeM-MLP | Scratch-RNN | Expert ceiling |" in table
+    assert (res / "inter_box_all.png").stat().st_size > 1000 and (res / "inter_delta.png").stat().st_size > 1000
+
+
+def fake_results(out, method, train_rates, test_rates):
+    objs = {}
+    for role, rates in (("train", train_rates), ("test", test_rates)):
+        for i, r in enumerate(rates):
+            objs[f"inter/{role}{i}"] = dict(name=f"{role} obj {i}", folder=f"{role}{i}", group="inter", role=role,
+                                            seeds={"0": [dict(success=k < 10 * r, steps=1) for k in range(10)]})
+    C.save_json_atomic(out / f"inter_{method}.json", dict(benchmark="inter", method=method, preset="cpu", rollouts=10,
+                                                          horizon=200, seeds=[0], objects=objs))
+
+
+def test_comparison_marks_best_and_second_and_ablations_are_differences(tmp_path):
+    fake_results(tmp_path, "dvk-mlp", [0.6], [0.4, 0.4])
+    fake_results(tmp_path, "scratch-mlp", [0.8], [0.2, 0.2])
+    fake_results(tmp_path, "cls-mlp", [0.5], [0.3, 0.3])
+    stage05().write_comparison(tmp_path, "inter", {})
+    rows = {line.split("|")[1].strip() + line.split("|")[2].strip(): [c.strip() for c in line.strip("|").split("|")][2:5]
+            for line in (tmp_path / "inter_comparison.md").read_text().splitlines() if line.startswith("|") and "±" in line}
+    # columns: DVK-MLP, [CLS]-MLP, Scratch-MLP
+    assert rows["Train Avg."] == ["*60.0 ± 0.0*", "50.0 ± 0.0", "**80.0 ± 0.0**"]
+    assert rows["Out-Of-Distribution Avg."] == ["**40.0 ± 0.0**", "*30.0 ± 0.0*", "20.0 ± 0.0"]
+    assert "| [CLS]-MLP | -10.0 | -10.0 |" in (tmp_path / "ablation.md").read_text()
+    assert (tmp_path / "inter_delta.png").exists() and (tmp_path / "inter_box_all.png").exists()
+
+
+def test_pretrained_encoder_without_weights_is_one_clear_line(chain, tmp_path, monkeypatch):
+    monkeypatch.setenv("DVK_CACHE", str(tmp_path))
+    r = run("04_train_bc.py", "--preset", "tiny", "--encoder", "vc1", "--demos", chain["demos"], "--features",
+            chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path, ok=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "vc1_vitb.pth" in r.stderr and "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth" in r.stderr
