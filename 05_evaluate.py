@@ -228,11 +228,11 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     avgs = {m: role_averages(r) for m, r in runs.items()}
 
     def cells(values: dict) -> list:
-        means = sorted({round(100 * np.mean(v), 1) for v in values.values() if v is not None}, reverse=True)
+        means = sorted({round(100 * np.mean(v), 1) for v in values.values() if isinstance(v, np.ndarray)}, reverse=True)
         out_ = []
         for m in methods:
             v = values.get(m, "n/a")
-            if v is None or isinstance(v, str):
+            if not isinstance(v, np.ndarray):
                 out_.append("missing" if v is None else v)
                 continue
             c, mu = fmt(v), round(100 * np.mean(v), 1)
@@ -250,7 +250,7 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
             if r_ == role:
                 lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |")
     for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
-        lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role) for m, a in avgs.items()})) + " | |")
+        lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role, "n/a") for m, a in avgs.items()})) + " | |")
     lines += [""] + [f"- {C.method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}, "
                      f"horizon {r['horizon']}" for m, r in runs.items()]
     write_markdown(out / f"{bench}_comparison.md", lines)

@@ -173,3 +173,12 @@ def test_pretrained_encoder_without_weights_is_one_clear_line(chain, tmp_path, m
             chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path, ok=False)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "vc1_vitb.pth" in r.stderr and "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth" in r.stderr
+
+
+def test_method_ids_name_the_ablation():
+    assert C.method_id("dvk", "mlp") == "dvk-mlp" and C.method_id("cls_gem", "mlp") == "clsgem-mlp"
+    assert C.method_id("dvk", "mlp", 25, 12) == "dvk-mlp-M25m12" and C.method_id("scratch", "rnn", 25, 12) == "scratch-rnn"
+    assert [C.method_label(m) for m in ("dvk-mlp-M400m200", "clsgem-mlp", "scratch-rnn", "vc1-mlp")] == \
+        ["DVK-MLP M=400/m=200", "[CLS]+GeM-MLP", "Scratch-RNN", "VC-1-MLP"]
+    assert stage05().is_ablation("dvk-mlp-M25m12") and stage05().is_ablation("cls-mlp")
+    assert not stage05().is_ablation("dvk-mlp") and not stage05().is_ablation("scratch-mlp")
