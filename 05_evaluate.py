@@ -427,6 +427,13 @@ def main():
     C.seed_everything(0)
     torch.set_num_threads(args.threads)
 
+    encoders = {k.replace("_", "") for k in C.ENCODERS}
+    for method in args.methods:
+        parts = method.split("-")
+        if len(parts) not in (2, 3) or parts[0] not in encoders or parts[1] not in C.HEADS:
+            raise C.DVKError(f"--methods {method!r}: expected <encoder>-<head>[-M<M>m<m>] with encoder in "
+                             f"{', '.join(sorted(encoders))} and head in {', '.join(C.HEADS)} (e.g. scratch-rnn)")
+
     # 2-4. each method: its policies through the closed loop, its table
     for method in (["expert"] if args.expert else args.methods):
         evaluate_method(args, cfg, method, out, ceiling)

@@ -182,3 +182,9 @@ def test_method_ids_name_the_ablation():
         ["DVK-MLP M=400/m=200", "[CLS]+GeM-MLP", "Scratch-RNN", "VC-1-MLP"]
     assert stage05().is_ablation("dvk-mlp-M25m12") and stage05().is_ablation("cls-mlp")
     assert not stage05().is_ablation("dvk-mlp") and not stage05().is_ablation("scratch-mlp")
+
+
+def test_unknown_method_is_one_clear_line(tmp_path):
+    r = run("05_evaluate.py", "--preset", "tiny", "--runs", tmp_path, "--results", tmp_path, "--methods", "scratch-mpl",
+            ok=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "'scratch-mpl'" in r.stderr, r.stderr
