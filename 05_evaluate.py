@@ -228,7 +228,9 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     avgs = {m: role_averages(r) for m, r in runs.items()}
 
     def cells(values: dict) -> list:
-        means = sorted({round(100 * np.mean(v), 1) for v in values.values() if isinstance(v, np.ndarray)}, reverse=True)
+        # ties share a mark; no mark when nothing succeeded (an all-zero row would be all bold)
+        means = sorted({round(100 * np.mean(v), 1) for v in values.values() if isinstance(v, np.ndarray)} - {0.0},
+                       reverse=True) + [None, None]
         out_ = []
         for m in methods:
             v = values.get(m, "n/a")
@@ -236,8 +238,7 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
                 out_.append("missing" if v is None else v)
                 continue
             c, mu = fmt(v), round(100 * np.mean(v), 1)
-            out_.append(f"**{c}**" if mu == means[0] and len(values) > 1 else
-                        f"*{c}*" if len(means) > 1 and mu == means[1] else c)
+            out_.append(f"**{c}**" if mu == means[0] and len(values) > 1 else f"*{c}*" if mu == means[1] else c)
         return out_
 
     lines = [f"# {bench} benchmark: all methods", "",
