@@ -98,8 +98,7 @@ def load_seed_policies(args, group, seeds):
     for s in seeds:
         path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
         bench = f"--benchmark intra --fold {group['fold']}" if "fold" in group else "--benchmark inter"
-        enc, head = group["run"].split("_", 1)[1].split("-")[:2]
-        enc = {k.replace("_", ""): k for k in C.ENCODERS}.get(enc, enc)
+        enc, head, _, _ = C.parse_method(group["run"].split("_", 1)[1])
         model, meta = C.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} "
                                           f"--head {head} --seed {s}")
         if args.references is not None and meta["encoder"] in C.VIT_STATES:
@@ -351,9 +350,7 @@ def write_strip(stem: Path, rollout: C.Rollout, n: int = 8) -> None:
     for suffix, save in ((".png", lambda p: strip.save(p, format="PNG")),
                          (".gif", lambda p: frames[0].save(p, format="GIF", save_all=True, append_images=frames[1::2],
                                                           duration=100, loop=0))):
-        tmp = stem.with_name(f".{stem.name}{suffix}.tmp")
-        save(tmp)
-        tmp.replace(stem.with_name(stem.name + suffix))
+        C.write_atomic(stem.with_name(stem.name + suffix), save)
 
 
 def evaluate_method(args, cfg, method, out, ceiling) -> Path:
@@ -428,12 +425,8 @@ def main():
     C.seed_everything(0)
     torch.set_num_threads(args.threads)
 
-    encoders = {k.replace("_", "") for k in C.ENCODERS}
-    for method in args.methods:
-        parts = method.split("-")
-        if len(parts) not in (2, 3) or parts[0] not in encoders or parts[1] not in C.HEADS:
-            raise C.DVKError(f"--methods {method!r}: expected <encoder>-<head>[-M<M>m<m>] with encoder in "
-                             f"{', '.join(sorted(encoders))} and head in {', '.join(C.HEADS)} (e.g. scratch-rnn)")
+    for method in args.methods:                      # a typo fails here, before any work
+        C.parse_method(method)
 
     # 2-4. each method: its policies through the closed loop, its table
     for method in (["expert"] if args.expert else args.methods):

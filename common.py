@@ -19,6 +19,7 @@ import logging
 import math
 import os
 import random
+import re
 import shutil
 import sys
 import tempfile
@@ -1495,14 +1496,22 @@ def method_id(encoder: str, head: str, M: int = M_CANDIDATES, m: int = M_KEEP) -
     return mid + (f"-M{M}m{m}" if encoder == "dvk" and (M, m) != (M_CANDIDATES, M_KEEP) else "")
 
 
+def parse_method(mid: str) -> tuple[str, str, int | None, int | None]:
+    """'clsgem-mlp' -> ('cls_gem', 'mlp', None, None), 'dvk-mlp-M25m12' -> ('dvk', 'mlp', 25, 12);
+    an id that names no encoder/head is a user error."""
+    ids = {k.replace("_", ""): k for k in ENCODERS}
+    parts = mid.split("-")
+    mm = re.fullmatch(r"M(\d+)m(\d+)", parts[2]) if len(parts) == 3 else None
+    if len(parts) not in (2, 3) or parts[0] not in ids or parts[1] not in HEADS or len(parts) == 3 and not mm:
+        raise DVKError(f"--methods {mid!r}: expected <encoder>-<head>[-M<M>m<m>] with encoder in "
+                       f"{', '.join(sorted(ids))} and head in {', '.join(HEADS)} (e.g. scratch-rnn)")
+    return ids[parts[0]], parts[1], *((int(mm[1]), int(mm[2])) if mm else (None, None))
+
+
 def method_label(mid: str) -> str:
     """'dvk-mlp' -> 'DVK-MLP', 'clsgem-mlp' -> '[CLS]+GeM-MLP', 'dvk-mlp-M25m12' -> 'DVK-MLP M=25/m=12'."""
-    enc, head, *mm = mid.split("-")
-    label = {k.replace("_", ""): v for k, v in ENCODERS.items()}.get(enc, enc) + "-" + HEADS.get(head, head)
-    if mm:
-        M, m = mm[0][1:].split("m")
-        label += f" M={M}/m={m}"
-    return label
+    enc, head, M, m = parse_method(mid)
+    return f"{ENCODERS[enc]}-{HEADS[head]}" + (f" M={M}/m={m}" if M else "")
 
 
 def references_digest(refs) -> str:
