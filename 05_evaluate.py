@@ -3,7 +3,8 @@
 For each object, R rollouts with the object's yaw swept evenly over 360 deg (paper: R = 50),
 closed loop: render -> encoder (ViT -> keypoints K(I) for DVK) -> policy -> action, until the
 object is lifted 10 cm (success) or the horizon ends. E environments run in lockstep, so each
-control step makes ONE batched encoder call for all of them (the ViT dominates the cost). Each
+control step makes ONE batched encoder call for all of them (the ViT dominates the cost); with
+--workers each env lives in its own process, so the E envs also step in parallel. Each
 seed is a policy trained with that seed (paper: 3 seeds); a method's table gives the per-object
 mean +- std over seeds, the train average and the out-of-distribution average, with the scripted
 expert's ceiling beside each object (results/expert_ceiling.json from `01_collect_demos.py
@@ -19,6 +20,7 @@ Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objec
     python 05_evaluate.py --preset paper --benchmark intra          # folds 0..3: runs/intra<k>_dvk-mlp_s<seed>
     python 05_evaluate.py --expert --objects "Mug D" --rollouts 50  # the scripted expert through this harness
     python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
+    python 05_evaluate.py --preset cpu --envs 8 --workers --pipeline  # envs in 8 processes, stepping in parallel
 
 Reads runs/<benchmark>[<fold>]_<method>_s<seed>/policy.pt. Writes, after every object (a rerun skips
 finished objects; --force redoes them): results/<benchmark>_<method>.json (per object, per seed,
@@ -55,6 +57,10 @@ def parse_args():
     p.add_argument("--horizon", type=int, help="steps per rollout (default: the preset's; the task's is 200)")
     p.add_argument("--seeds", type=int, nargs="+", help="training seeds to evaluate (one policy each)")
     p.add_argument("--envs", type=int, default=4, help="E: environments stepped in lockstep (one ViT call per step)")
+    p.add_argument("--workers", action="store_true", help="each env in its own process, so the E envs step in "
+                   "parallel (~1 GB each; identical rollouts)")
+    p.add_argument("--pipeline", action="store_true", help="with --workers: two halves of the envs alternate, one "
+                   "stepping while the ViT encodes the other's frames")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads; 1 is fastest when other jobs share "
                    "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
     p.add_argument("--methods", nargs="+", default=["dvk-mlp"], help="method ids as 04 names its runs "
@@ -117,27 +123,32 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
     meta0 = next(iter(policies.values()))[1] if policies else None
     size = meta0["camera_image_size"] if meta0 else 96
     n_env = max(1, min(args.envs, cfg["rollouts"]))
-    envs = [C.make_env(folder, size, render=not args.expert, seed=i) for i in range(n_env)]
+    envs = (C.start_env_workers(folder, size, n_env, render=not args.expert) if args.workers
+            else [C.make_env(folder, size, render=not args.expert, seed=i) for i in range(n_env)])
     yaws, seeds, recorded, vit_s, t0, steps = C.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
     vit_cache, loop_s = {}, 0.0
-    with C.progress(desc=bar_desc, unit="step") as bar:
-        for s in (cfg["seeds"] if not args.expert else [0]):
-            if args.expert:
-                policy = C.ExpertPolicy(envs)
-            else:
-                policy = C.make_live_policy(*policies[s], vit_cache)
-            t_loop = time.time()
-            rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar)
-            loop_s += time.time() - t_loop
-            recorded = recorded or (rs[0] if rs[0].frames else None)
-            seeds[str(s)] = [dict(yaw_deg=r.yaw_deg, success=r.success, steps=r.steps,
-                                  **({"error": r.error} if r.error else {})) for r in rs]
-            steps += sum(r.steps for r in rs)
-    for e in envs:
-        e.close()
+    try:
+        with C.progress(desc=bar_desc, unit="step") as bar:
+            for s in (cfg["seeds"] if not args.expert else [0]):
+                if args.expert:
+                    policy = C.ExpertPolicy(envs)
+                else:
+                    policy = C.make_live_policy(*policies[s], vit_cache)
+                t_loop = time.time()
+                rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar,
+                                    pipeline=args.pipeline)
+                loop_s += time.time() - t_loop
+                recorded = recorded or (rs[0] if rs[0].frames else None)
+                seeds[str(s)] = [dict(yaw_deg=r.yaw_deg, success=r.success, steps=r.steps,
+                                      **({"error": r.error} if r.error else {})) for r in rs]
+                steps += sum(r.steps for r in rs)
+    finally:                                        # also on Ctrl-C: no env worker left behind
+        for e in envs:
+            e.close()
     vit_s = sum(e.seconds for e in vit_cache.values())
     wall = time.time() - t0
     timing = dict(env_steps=steps, wall_s=round(wall, 2), loop_s=round(loop_s, 2), vit_s=round(vit_s, 2), envs=n_env,
+                  workers=args.workers, pipeline=args.pipeline,
                   steps_per_s=round(steps / loop_s, 3), vit_only_steps_per_s=round(steps / vit_s, 3) if vit_s else None)
     return seeds, recorded, timing
 
@@ -382,7 +393,7 @@ def evaluate_method(args, cfg, method, out, ceiling) -> Path:
     # 3. per object: R rollouts x S seeds, written as soon as the object is done
     for group, role, name, folder, why, policies in plan:
         key = f"{group}/{folder}"
-        if key in results["objects"] and "missing" not in results["objects"][key]:   # missing: look again
+        if not args.force and key in results["objects"] and "missing" not in results["objects"][key]:  # missing: look again
             print(f"{stem} {key}: already evaluated, skipping (--force to redo)")
             continue
         entry = dict(name=C.display_name(folder), folder=folder, group=group, role=role)
@@ -396,6 +407,10 @@ def evaluate_method(args, cfg, method, out, ceiling) -> Path:
             print(f"{entry['name']:>18}: success {fmt(per_seed_rates(entry))} %, {t['env_steps']} env steps in "
                   f"{t['loop_s']:.1f} s = {t['steps_per_s']:.2f} steps/s with {t['envs']} envs in lockstep "
                   f"(ViT-only bound {t['vit_only_steps_per_s']} steps/s)")
+        # re-read before writing: another 05 (e.g. a second fold's lane) may have added its objects meanwhile
+        on_disk = json.loads(json_path.read_text()) if json_path.exists() else {}
+        if all(on_disk.get(k) == results[k] for k in ("rollouts", "horizon", "seeds")):
+            results["objects"] = {**on_disk.get("objects", {}), **results["objects"]}
         results["objects"][key] = entry
         C.save_json_atomic(json_path, results)
         write_table(out / f"{stem}.md", results, ceiling)
@@ -417,6 +432,8 @@ def main():
             cfg[k] = getattr(args, k)
     if args.expert:
         cfg["seeds"] = [0]
+    if args.pipeline and not args.workers:
+        raise C.DVKError("--pipeline alternates worker processes: add --workers")
     if cfg["rollouts"] < 1 or cfg["horizon"] < 1 or args.envs < 1:
         raise C.DVKError("--rollouts, --horizon and --envs must be >= 1")
     out = C.ensure_writable_dir(args.results)

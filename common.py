@@ -11,6 +11,7 @@ Read top to bottom; every function is used by at least one stage script or test.
 """
 from __future__ import annotations
 
+import contextlib
 import difflib
 import hashlib
 import importlib.util
@@ -2061,11 +2062,235 @@ def even_yaws(n: int) -> list[float]:
     return [float(y) for y in np.arange(n) * 360.0 / n]
 
 
-def run_lockstep(envs, policy, yaws_deg, horizon: int, record: int = 0, bar=None) -> list[Rollout]:
+# --- environments in worker processes (05_evaluate.py --workers) -------------------------------
+#
+# In process, the lockstep loop steps its E envs one after another while the ViT waits. An
+# EnvWorker holds one env in its own process, so all E step at once (step_async, then step_wait)
+# and, pipelined, while the ViT encodes the other half's frames. Rollouts are identical to in-process
+# ones (tests/test_workers.py). Start method 'forkserver': plain fork would copy torch's OpenMP pool
+# and an EGL context, neither of which survives a fork; the fork server is a fresh interpreter,
+# started with one thread per library, that imports the main script and this module once; each
+# worker forks from it, then builds its env. ~1 GB resident per worker.
+
+WORKER_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", f"{CAMERA_NAME}_image")  # what policies read
+# one thread per worker (the parallelism is the other workers); LP_NUM_THREADS=0: Mesa's llvmpipe
+# (EGL without a GPU) rasterises in the calling thread, not one thread per core.
+WORKER_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "LP_NUM_THREADS": "0"}
+
+
+class WorkerError(RuntimeError):
+    """An env worker died, gave no reply in time, or was closed."""
+
+
+def _env_worker(conn, make_kwargs: dict) -> None:
+    """The worker process: build the env, then answer (command, argument) messages with
+    ('ok', result) or ('err', exception) until 'close' or until the parent's end of the pipe closes."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)          # Ctrl-C is the parent's: it closes us
+    torch.set_num_threads(1)
+    env = None
+    try:
+        env = make_env(**make_kwargs)
+        conn.send(("ok", os.getpid()))
+        while True:
+            try:
+                cmd, arg = conn.recv()
+            except (EOFError, OSError):                   # the parent is gone
+                break
+            if cmd == "close":
+                break
+            try:
+                if cmd in ("step", "reset"):
+                    obs, *rest = env.step(arg) if cmd == "step" else (env.reset(),)
+                    res = ({k: obs[k] for k in WORKER_OBS_KEYS if k in obs}, *rest, bool(env._check_success()))
+                elif cmd == "getattr":                     # a value comes back; a method is called remotely
+                    v = getattr(env, arg)
+                    res = ("method", None) if callable(v) else ("value", v)
+                elif cmd == "call":
+                    res = getattr(env, arg[0])(*arg[1])
+                msg = ("ok", res)
+            except Exception as e:                         # noqa: BLE001 (goes back to the caller)
+                msg = ("err", e)
+            try:
+                conn.send(msg)
+            except Exception as e:                         # noqa: BLE001 (an unpicklable reply)
+                conn.send(("err", WorkerError(f"{cmd}: reply could not be sent back: {e}")))
+    except Exception as e:                                 # noqa: BLE001 (make_env failed)
+        conn.send(("err", e))
+    finally:
+        if env is not None:
+            env.close()
+        conn.close()
+
+
+class EnvWorker:
+    """make_env(name, image_size, render, seed) in its own process, with the env methods the
+    harness and the scripted expert use. step_async(action) / step_wait() split a step so that all
+    workers step at once; any other attribute is looked up in the worker (a method becomes a remote
+    call). An exception inside the worker is raised again by the call that caused it, for that env
+    only; a dead worker raises WorkerError and is restarted by its next reset()."""
+
+    def __init__(self, name: str, image_size: int = 128, render: bool = True, seed: int = 0,
+                 timeout: float = 600.0, wait: bool = True):
+        self._kwargs, self._timeout = dict(name=name, image_size=image_size, render=render, seed=seed), timeout
+        self._proc = self._conn = self._pending = self._placement = None
+        self._success, self.pid = None, None
+        self._start(wait)
+
+    def _start(self, wait=True) -> None:
+        import multiprocessing as mp
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["__main__", __name__])
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_env_worker, args=(child, self._kwargs), daemon=True,
+                                 name=f"EnvWorker-{self._kwargs['name']}-{self._kwargs['seed']}")
+        saved = dict(os.environ)                              # the fork server starts with os.environ as it is now
+        os.environ.update({k: os.environ.get(k, v) if k == "LP_NUM_THREADS" else v for k, v in WORKER_THREADS.items()})
+        try:
+            self._proc.start()
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+        child.close()                                      # now the worker's death reads as EOF here
+        self._pending = "start"
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> "EnvWorker":
+        if self._pending == "start":
+            self.pid = self._recv()
+        return self
+
+    def _send(self, cmd: str, arg=None) -> None:
+        if self._proc is None:
+            raise WorkerError(f"env worker for {self._kwargs['name']} is closed or dead; reset() restarts it")
+        assert self._pending is None, f"env worker still owes a reply to {self._pending!r}"
+        try:
+            self._conn.send((cmd, arg))
+        except OSError as e:
+            self._died(f"could not send {cmd!r} ({e})")
+        self._pending, self._success = cmd, None
+
+    def _recv(self):
+        cmd, self._pending = self._pending, None
+        try:
+            if not self._conn.poll(self._timeout):
+                self.close()
+                raise WorkerError(f"env worker gave no reply to {cmd!r} in {self._timeout:.0f} s; killed it")
+            status, payload = self._conn.recv()
+        except (EOFError, OSError):
+            self._died(f"during {cmd!r}")
+        if status == "err":
+            raise payload
+        return payload
+
+    def _died(self, what: str):
+        self._proc.join(1.0)
+        code, pid = self._proc.exitcode, self._proc.pid
+        self.close()
+        raise WorkerError(f"env worker (pid {pid}) died {what}, exit code {code}")
+
+    def _call(self, name: str, *args):
+        self._send("call", (name, args))
+        return self._recv()
+
+    def close(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            try:
+                if self._pending and self._conn.poll(5.0):  # a reply it may be blocked sending
+                    self._conn.recv()
+                self._conn.send(("close", None))
+                proc.join(5.0)                              # (a reply it still sends is dropped with the pipe)
+            except (OSError, EOFError):
+                pass
+            if proc.is_alive():
+                proc.kill()
+            proc.join()                                     # reaped: no zombie
+            self._conn.close()
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # the env API that run_lockstep uses
+    def set_next_placement(self, yaw: float, xy=(0.0, 0.0)) -> None:
+        self._placement = (yaw, xy)
+        if self._proc is not None:                          # a dead worker gets it on restart
+            self._call("set_next_placement", yaw, xy)
+
+    def reset(self) -> dict:
+        if self._proc is None:                              # died earlier: a fresh worker, same env
+            self._start()
+            if self._placement is not None:
+                self._call("set_next_placement", *self._placement)
+        self._send("reset")
+        obs, self._success = self._recv()
+        return obs
+
+    def step_async(self, action) -> None:
+        self._send("step", np.asarray(action))
+
+    def step_wait(self):
+        obs, r, done, info, self._success = self._recv()
+        return obs, r, done, info
+
+    def step(self, action):
+        self.step_async(action)
+        return self.step_wait()
+
+    def _check_success(self) -> bool:
+        if self._success is None:                           # after some other call: ask the env
+            self._success = bool(self._call("_check_success"))
+        return self._success
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        self._send("getattr", name)
+        kind, v = self._recv()
+        return (lambda *args: self._call(name, *args)) if kind == "method" else v
+
+
+class EnvWorkers(list):
+    """A list of EnvWorker that closes them all when its `with` block ends (also on Ctrl-C)."""
+
+    def close(self) -> None:
+        for w in self:
+            w.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def start_env_workers(name: str, image_size: int = 128, n: int = 1, render: bool = True) -> EnvWorkers:
+    """n workers for one object, seeds 0..n-1 like in-process envs, building their envs in parallel."""
+    workers = EnvWorkers()
+    try:
+        for seed in range(n):
+            workers.append(EnvWorker(name, image_size, render, seed, wait=False))
+        for w in workers:
+            w.wait_ready()
+    except BaseException:
+        workers.close()
+        raise
+    return workers
+
+
+def run_lockstep(envs, policy, yaws_deg, horizon: int, record: int = 0, bar=None,
+                 pipeline: bool = False) -> list[Rollout]:
     """Roll out one episode per yaw, len(envs) at a time in lockstep: at each control step the
     active envs' observations go to the policy together (one batched ViT call), then every env
     steps. A rollout ends at success or after `horizon` steps. An exception in one env's reset or
-    step ends only that rollout (its error is kept). record: how many first rollouts keep frames."""
+    step ends only that rollout (its error is kept). record: how many first rollouts keep frames.
+    Envs with step_async (EnvWorker) get all actions before any result is read, so they step in
+    parallel; pipeline=True then splits the envs in two halves that alternate, the ViT call for one
+    half running while the other half steps (each rollout's steps are the same; the ViT batches are
+    half as large)."""
+    asyn = all(hasattr(type(e), "step_async") for e in envs)
     out = []
     for c in range(0, len(yaws_deg), len(envs)):
         chunk = [Rollout(y) for y in yaws_deg[c:c + len(envs)]]
@@ -2079,28 +2304,53 @@ def run_lockstep(envs, policy, yaws_deg, horizon: int, record: int = 0, bar=None
                 live.append(i)
             except Exception as e:                      # noqa: BLE001 (one rollout's crash)
                 r.error = f"{type(e).__name__}: {e}"
-        for _ in range(horizon):
-            if not live:
-                break
-            actions, kps = policy.act([obs[i] for i in live], live)               # B x 4, B x m x 2
-            still = []
-            for j, i in enumerate(live):
-                r = chunk[i]
-                if c + i < record:
-                    r.frames.append(image_from_obs(obs[i]))
-                    if kps is not None:
-                        r.keypoints.append(kps[j])
-                try:
-                    obs[i], _, _, _ = envs[i].step(actions[j])
-                    r.steps += 1
-                    r.success = bool(envs[i]._check_success())
-                except Exception as e:                  # noqa: BLE001
-                    r.error = f"{type(e).__name__}: {e}"
-                    continue
-                if not r.success:
-                    still.append(i)
-            if bar is not None:
-                bar.update(len(live))
-            live = still
+        groups = [live[:len(live) // 2], live[len(live) // 2:]] if asyn and pipeline and len(live) > 1 else [live]
+        sent = [_act_and_send(envs, policy, chunk, obs, g, c, record, asyn) if horizon else None
+                for g in groups]
+        steps = [0] * len(groups)
+        while any(sent):                                # per group: collect its steps, act again
+            for g in range(len(groups)):
+                if sent[g]:
+                    if bar is not None:
+                        bar.update(len(groups[g]))
+                    groups[g], steps[g] = _collect_steps(envs, chunk, obs, sent[g], asyn), steps[g] + 1
+                    sent[g] = (_act_and_send(envs, policy, chunk, obs, groups[g], c, record, asyn)
+                               if groups[g] and steps[g] < horizon else None)
         out += chunk
     return out
+
+
+def _act_and_send(envs, policy, chunk, obs, group, c, record, asyn) -> list:
+    """The policy's actions for a group of live env slots (one batched call); async envs get theirs
+    at once. Returns the (slot, action) pairs to collect."""
+    actions, kps = policy.act([obs[i] for i in group], group)                   # B x 4, B x m x 2
+    todo = []
+    for j, i in enumerate(group):
+        if c + i < record:
+            chunk[i].frames.append(image_from_obs(obs[i]))
+            if kps is not None:
+                chunk[i].keypoints.append(kps[j])
+        try:
+            if asyn:
+                envs[i].step_async(actions[j])
+            todo.append((i, actions[j]))
+        except Exception as e:                          # noqa: BLE001
+            chunk[i].error = f"{type(e).__name__}: {e}"
+    return todo
+
+
+def _collect_steps(envs, chunk, obs, todo, asyn) -> list:
+    """Step (plain envs) or collect (async envs) each slot; returns the slots that go on."""
+    still = []
+    for i, action in todo:
+        r = chunk[i]
+        try:
+            obs[i], _, _, _ = envs[i].step_wait() if asyn else envs[i].step(action)
+            r.steps += 1
+            r.success = bool(envs[i]._check_success())
+        except Exception as e:                          # noqa: BLE001
+            r.error = f"{type(e).__name__}: {e}"
+            continue
+        if not r.success:
+            still.append(i)
+    return still
