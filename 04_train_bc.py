@@ -256,7 +256,8 @@ def main():
         for e in envs:
             e.close()
     print(f"loss {log[0]['loss']:.4f} (epoch 1) -> {log[-1]['loss']:.4f} (epoch {len(log)}) in "
-          f"{time.time() - t0:.0f} s; kept epoch {best['epoch']} (success {best.get('success', 'not rolled out')})"
+          f"{time.time() - t0:.0f} s; kept epoch {best['epoch']} "
+          f"({'success %.1f %%' % (100 * best['success']) if 'success' in best else 'not rolled out'})"
           f" -> {run_dir / 'policy.pt'}")
 
 

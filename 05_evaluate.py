@@ -196,7 +196,7 @@ def write_table(path: Path, results: dict, ceiling: dict) -> None:
              f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",
              "", f"| Split | Object | {col} | Expert ceiling |", "|---|---|---|---|"]
     for role, label in (("train", "Train"), ("test", "Test")):
-        for e in results["objects"].values():
+        for e in sorted(results["objects"].values(), key=lambda e: e["group"]):     # intra: fold by fold
             if e["role"] == role:
                 cell = f"missing ({e['missing']})" if "missing" in e else fmt(per_seed_rates(e))
                 lines.append(f"| {label} | {object_label(e)} | {cell} | {ceiling_cell(e['folder'], ceiling)} |")
@@ -257,7 +257,7 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
              "| Split | Object | " + " | ".join(C.method_label(m) for m in methods) + " | Expert ceiling |",
              "|---|---|" + "---|" * (len(methods) + 1)]
     for role, label in (("train", "Train"), ("test", "Test")):
-        for key, (r_, name, folder, values) in rows.items():
+        for key, (r_, name, folder, values) in sorted(rows.items(), key=lambda kv: kv[0].split("/")[0]):
             if r_ == role:
                 lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |")
     for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):

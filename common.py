@@ -2075,6 +2075,10 @@ def even_yaws(n: int) -> list[float]:
 WORKER_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", f"{CAMERA_NAME}_image")  # what policies read
 # one thread per worker (the parallelism is the other workers); LP_NUM_THREADS=0: Mesa's llvmpipe
 # (EGL without a GPU) rasterises in the calling thread, not one thread per core.
+# workers run niced: when the envs outnumber the free cores, the ViT's thread in the main process
+# keeps its core and the workers share the rest (measured, 2 cores, E = 8, 224 px, pipelined:
+# ~1.8x -> ~2.0x of one env; tests/bench_lockstep.py --nice 0 / 10)
+WORKER_NICE = 10
 WORKER_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "LP_NUM_THREADS": "0"}
 
 
@@ -2082,12 +2086,13 @@ class WorkerError(RuntimeError):
     """An env worker died, gave no reply in time, or was closed."""
 
 
-def _env_worker(conn, make_kwargs: dict) -> None:
+def _env_worker(conn, make_kwargs: dict, nice: int) -> None:
     """The worker process: build the env, then answer (command, argument) messages with
     ('ok', result) or ('err', exception) until 'close' or until the parent's end of the pipe closes."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # Ctrl-C is the parent's: it closes us
     torch.set_num_threads(1)
+    os.nice(nice)
     env = None
     try:
         env = make_env(**make_kwargs)
@@ -2131,8 +2136,9 @@ class EnvWorker:
     only; a dead worker raises WorkerError and is restarted by its next reset()."""
 
     def __init__(self, name: str, image_size: int = 128, render: bool = True, seed: int = 0,
-                 timeout: float = 600.0, wait: bool = True):
+                 timeout: float = 600.0, wait: bool = True, nice: int = WORKER_NICE):
         self._kwargs, self._timeout = dict(name=name, image_size=image_size, render=render, seed=seed), timeout
+        self._nice = nice
         self._proc = self._conn = self._pending = self._placement = None
         self._success, self.pid = None, None
         self._start(wait)
@@ -2142,7 +2148,7 @@ class EnvWorker:
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["__main__", __name__])
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_env_worker, args=(child, self._kwargs), daemon=True,
+        self._proc = ctx.Process(target=_env_worker, args=(child, self._kwargs, self._nice), daemon=True,
                                  name=f"EnvWorker-{self._kwargs['name']}-{self._kwargs['seed']}")
         saved = dict(os.environ)                              # the fork server starts with os.environ as it is now
         os.environ.update({k: os.environ.get(k, v) if k == "LP_NUM_THREADS" else v for k, v in WORKER_THREADS.items()})
@@ -2266,12 +2272,12 @@ class EnvWorkers(list):
         self.close()
 
 
-def start_env_workers(name: str, image_size: int = 128, n: int = 1, render: bool = True) -> EnvWorkers:
+def start_env_workers(name: str, image_size: int = 128, n: int = 1, render: bool = True, nice: int = WORKER_NICE) -> EnvWorkers:
     """n workers for one object, seeds 0..n-1 like in-process envs, building their envs in parallel."""
     workers = EnvWorkers()
     try:
         for seed in range(n):
-            workers.append(EnvWorker(name, image_size, render, seed, wait=False))
+            workers.append(EnvWorker(name, image_size, render, seed, wait=False, nice=nice))
         for w in workers:
             w.wait_ready()
     except BaseException:

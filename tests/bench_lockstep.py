@@ -38,6 +38,8 @@ def parse_args():
     p.add_argument("--vit-sizes", type=int, nargs="+", default=[224, 112], help="ViT input sizes (multiples of 14)")
     p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="which harnesses to time")
     p.add_argument("--repeats", type=int, default=2, help="measurements per mode (interleaved); medians reported")
+    p.add_argument("--nice", type=int, default=10, help="niceness of the env workers (common.WORKER_NICE: the ViT "
+                   "keeps its core)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the main process (05's default: 1)")
     p.add_argument("--out", type=Path, default=ROOT / "results" / "bench_lockstep.json", help="JSON output")
     return p.parse_args()
@@ -59,7 +61,7 @@ def main():
     local = [C.make_env(a.object, a.camera_size, seed=i) for i in range(a.envs)]
     setup = {"inproc_make_env_s": round(time.perf_counter() - t, 1)}
     t = time.perf_counter()
-    with C.start_env_workers(a.object, a.camera_size, a.envs) as workers:
+    with C.start_env_workers(a.object, a.camera_size, a.envs, nice=a.nice) as workers:
         setup["workers_start_s"] = round(time.perf_counter() - t, 1)
         runs = []
         for vit in a.vit_sizes:
