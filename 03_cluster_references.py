@@ -14,12 +14,14 @@ like paper Fig. 3) and one reference's cosine-similarity heatmap over several ob
     python 03_cluster_references.py --preset cpu                     # Mug D, Pan, Screwdriver
     python 03_cluster_references.py --objects "Mug D" Pan Screwdriver --M 100 --m 50 --tau 0.065
     python 03_cluster_references.py --preset cpu --heatmap-objects "Mug A" Pan --heatmap-ref 3
+    python 03_cluster_references.py --preset cpu --benchmark intra --fold 0   # Mugs B, C, D -> references_intra0.npz
 
 Writes features/references.npz (--out):
     reference_features float32 m x 384   the kept centroids f_k, ranked by votes
     kept int64 m (cluster ids), votes int64 M, centroids float32 M x 384, cluster_sizes int64 M,
     M, m, tau, backbone, grid, image_size, objects, frames (J), every, inertia, kmeans_seconds
-and features/figures/keypoints.png, features/figures/similarity.png (--figures).
+and features/figures/keypoints.png, features/figures/similarity.png (--figures; intra:
+features/references_intra<k>.npz and features/figures_intra<k>/).
 """
 from __future__ import annotations
 
@@ -39,9 +41,13 @@ def parse_args():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(C.PRESETS), default="cpu", help="named size of the run (objects, --every)")
     p.add_argument("--objects", nargs="+", help="training objects (paper names or GSO folders); default: the preset's")
+    p.add_argument("--benchmark", choices=["inter", "intra"], default="inter", help="intra: cluster one fold's "
+                   "3 training mugs (the held-out mug's frames never enter the bag)")
+    p.add_argument("--fold", type=int, default=0, help="intra only: fold 0..3 (test mug A..D left out)")
     p.add_argument("--features", type=Path, default=Path("features"), help="folder of stage 02's <folder>.npz")
     p.add_argument("--demos", type=Path, default=Path("demos"), help="folder of stage 01's <folder>.npz (figure images)")
-    p.add_argument("--out", type=Path, default=Path("features/references.npz"), help="output references file")
+    p.add_argument("--out", type=Path, help="output references file; default features/references.npz "
+                   "(intra: features/references_intra<fold>.npz)")
     p.add_argument("--figures", type=Path, help="folder for the two PNGs; default: figures/ beside --out")
     p.add_argument("--M", type=int, default=C.M_CANDIDATES, help="M: K-Means candidate clusters (paper: 100)")
     p.add_argument("--m", type=int, default=C.M_KEEP, help="m: reference features kept, the most voted (paper: 50)")
@@ -196,13 +202,17 @@ def draw_similarity(names, folders, feats, ref, ref_rank, demos_dir, path):
 def main():
     # 1. settings
     args = parse_args()
-    names = args.objects or C.PRESETS[args.preset]["objects"]
+    if args.benchmark == "intra" and not 0 <= args.fold < len(C.INTRA_FOLDS):
+        raise C.DVKError(f"--fold {args.fold}: the intra benchmark has folds 0..{len(C.INTRA_FOLDS) - 1}")
+    intra = args.benchmark == "intra"
+    names = args.objects or (C.INTRA_FOLDS[args.fold]["train"] if intra else C.PRESETS[args.preset]["objects"])
+    args.out = args.out or Path("features") / (f"references_intra{args.fold}.npz" if intra else "references.npz")
     folders = [C.folder_name(n) for n in names]
     every = args.every or C.PRESETS[args.preset]["cluster_every"]
     if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
         raise C.DVKError(f"need --every >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
                          f"M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
-    figures = C.ensure_writable_dir(args.figures or args.out.parent / "figures")
+    figures = C.ensure_writable_dir(args.figures or args.out.parent / ("figures" + (f"_intra{args.fold}" if intra else "")))
 
     # 2. the training objects' features, all from one extraction
     feats = [load_features(n, f, args.features) for n, f in zip(names, folders)]

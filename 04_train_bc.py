@@ -33,7 +33,7 @@ Presets (an epoch = `steps` gradient steps, robomimic's convention):
     python 04_train_bc.py --preset cpu --encoder cls_gem                   # [CLS]+GeM-MLP (Table III)
     python 04_train_bc.py --preset cpu --references features/refs_M25.npz  # DVK M=25/m=12 (03 --M 25 --m 12)
     python 04_train_bc.py --preset cpu --encoder r3m --weights ~/r3m_50/model.pt
-    python 04_train_bc.py --preset paper --benchmark intra --fold 0 --references features/refs_intra0.npz
+    python 04_train_bc.py --preset paper --benchmark intra --fold 0      # features/references_intra0.npz (03 --fold 0)
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
 
 Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
@@ -79,7 +79,8 @@ def parse_args():
     p.add_argument("--objects", nargs="+", help="training objects; default: the split's (tiny: the tiny preset's)")
     p.add_argument("--demos", type=Path, default=Path("demos"), help="stage 01's <folder>.npz (proprio, actions, images)")
     p.add_argument("--features", type=Path, default=Path("features"), help="stage 02's <folder>.npz (keys, cls, gem)")
-    p.add_argument("--references", type=Path, default=Path("features/references.npz"), help="stage 03's references")
+    p.add_argument("--references", type=Path, help="stage 03's references; default features/references.npz "
+                   "(intra: features/references_intra<fold>.npz)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="parent folder of runs/<name>/")
     p.add_argument("--name", help="run name; default <benchmark>[<fold>]_<method>_s<seed>, e.g. inter_dvk-mlp_s0")
     p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), "
@@ -97,11 +98,11 @@ def parse_args():
 
 
 def training_objects(args) -> list[str]:
+    if args.benchmark == "intra" and not 0 <= args.fold < len(C.INTRA_FOLDS):
+        raise C.DVKError(f"--fold {args.fold}: the intra benchmark has folds 0..{len(C.INTRA_FOLDS) - 1}")
     if args.objects:
         return args.objects
     if args.benchmark == "intra":
-        if not 0 <= args.fold < len(C.INTRA_FOLDS):
-            raise C.DVKError(f"--fold {args.fold}: the intra benchmark has folds 0..{len(C.INTRA_FOLDS) - 1}")
         return C.INTRA_FOLDS[args.fold]["train"]
     return C.PRESETS["tiny"]["objects"] if args.preset == "tiny" else C.INTER_TRAIN
 
@@ -186,7 +187,15 @@ def main():
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
     names = training_objects(args)
+    intra = args.benchmark == "intra"
+    args.references = args.references or Path("features") / (f"references_intra{args.fold}.npz" if intra
+                                                              else "references.npz")
     refs = load_references(args.references)
+    clustered_on = list(refs["objects"]) if "objects" in refs else []
+    held_out = [n for n in (C.INTRA_FOLDS[args.fold]["test"] if intra else []) if C.folder_name(n) in clustered_on]
+    if held_out:                    # the test mug's own frames chose the references: a leak
+        raise C.DVKError(f"{args.references} was clustered on the held-out {held_out[0]}; run "
+                         f"03_cluster_references.py --benchmark intra --fold {args.fold}")
     M, m = (int(refs["M"]), int(refs["m"])) if "M" in refs else (C.M_CANDIDATES, len(refs["reference_features"]))
     method = C.method_id(args.encoder, args.head, M, m)
     name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"

@@ -124,3 +124,12 @@ def test_training_on_features_of_another_backbone(chain, tmp_path):
     r = run("04_train_bc.py", "--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
             "--references", tmp_path / "refs_s8.npz", "--runs", tmp_path, ok=False)
     assert_user_error(r, "dinov2_vits14_imgfocus", "dino_vits8", "re-extract or re-cluster")
+
+
+def test_intra_references_clustered_on_the_held_out_mug(chain, tmp_path):
+    """The tiny references were clustered on Mug D and the screwdriver; fold 3 holds Mug D out, so
+    training fold 3 on them would let the test mug choose the keypoints."""
+    r = run("04_train_bc.py", "--preset", "tiny", "--benchmark", "intra", "--fold", 3, "--demos", chain["demos"],
+            "--features", chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path,
+            ok=False)
+    assert_user_error(r, "clustered on the held-out Mug D", "03_cluster_references.py --benchmark intra --fold 3")
