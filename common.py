@@ -2330,7 +2330,7 @@ def _act_and_send(envs, policy, chunk, obs, group, c, record, asyn) -> list:
     """The policy's actions for a group of live env slots (one batched call); async envs get theirs
     at once. Returns the (slot, action) pairs to collect."""
     actions, kps = policy.act([obs[i] for i in group], group)                   # B x 4, B x m x 2
-    todo = []
+    pending = []
     for j, i in enumerate(group):
         if c + i < record:
             chunk[i].frames.append(image_from_obs(obs[i]))
@@ -2339,16 +2339,16 @@ def _act_and_send(envs, policy, chunk, obs, group, c, record, asyn) -> list:
         try:
             if asyn:
                 envs[i].step_async(actions[j])
-            todo.append((i, actions[j]))
+            pending.append((i, actions[j]))
         except Exception as e:                          # noqa: BLE001
             chunk[i].error = f"{type(e).__name__}: {e}"
-    return todo
+    return pending
 
 
-def _collect_steps(envs, chunk, obs, todo, asyn) -> list:
+def _collect_steps(envs, chunk, obs, pending, asyn) -> list:
     """Step (plain envs) or collect (async envs) each slot; returns the slots that go on."""
     still = []
-    for i, action in todo:
+    for i, action in pending:
         r = chunk[i]
         try:
             obs[i], _, _, _ = envs[i].step_wait() if asyn else envs[i].step(action)
