@@ -202,11 +202,10 @@ def draw_similarity(names, folders, feats, ref, ref_rank, demos_dir, path):
 def main():
     # 1. settings
     args = parse_args()
-    if args.benchmark == "intra" and not 0 <= args.fold < len(C.INTRA_FOLDS):
-        raise C.DVKError(f"--fold {args.fold}: the intra benchmark has folds 0..{len(C.INTRA_FOLDS) - 1}")
     intra = args.benchmark == "intra"
-    names = args.objects or (C.INTRA_FOLDS[args.fold]["train"] if intra else C.PRESETS[args.preset]["objects"])
-    args.out = args.out or Path("features") / (f"references_intra{args.fold}.npz" if intra else "references.npz")
+    fold = C.intra_fold(args.fold) if intra else None
+    names = args.objects or (fold["train"] if intra else C.PRESETS[args.preset]["objects"])
+    args.out = args.out or C.default_references(args.benchmark, args.fold)
     folders = [C.folder_name(n) for n in names]
     every = args.every or C.PRESETS[args.preset]["cluster_every"]
     if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:

@@ -98,12 +98,11 @@ def parse_args():
 
 
 def training_objects(args) -> list[str]:
-    if args.benchmark == "intra" and not 0 <= args.fold < len(C.INTRA_FOLDS):
-        raise C.DVKError(f"--fold {args.fold}: the intra benchmark has folds 0..{len(C.INTRA_FOLDS) - 1}")
+    fold = C.intra_fold(args.fold) if args.benchmark == "intra" else None
     if args.objects:
         return args.objects
-    if args.benchmark == "intra":
-        return C.INTRA_FOLDS[args.fold]["train"]
+    if fold:
+        return fold["train"]
     return C.PRESETS["tiny"]["objects"] if args.preset == "tiny" else C.INTER_TRAIN
 
 
@@ -188,11 +187,10 @@ def main():
             cfg[k] = getattr(args, k)
     names = training_objects(args)
     intra = args.benchmark == "intra"
-    args.references = args.references or Path("features") / (f"references_intra{args.fold}.npz" if intra
-                                                              else "references.npz")
+    args.references = args.references or C.default_references(args.benchmark, args.fold)
     refs = load_references(args.references)
     clustered_on = list(refs["objects"]) if "objects" in refs else []
-    held_out = [n for n in (C.INTRA_FOLDS[args.fold]["test"] if intra else []) if C.folder_name(n) in clustered_on]
+    held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
     if held_out:                    # the test mug's own frames chose the references: a leak
         raise C.DVKError(f"{args.references} was clustered on the held-out {held_out[0]}; run "
                          f"03_cluster_references.py --benchmark intra --fold {args.fold}")

@@ -80,7 +80,7 @@ def groups_of(args, method) -> list[dict]:
     if args.expert:
         return [dict(group="expert", run=None, test=[], train=args.objects or ["Mug D"])]
     if args.benchmark == "intra":
-        return [dict(group=f"fold{k}", run=f"intra{k}_{method}", fold=k, test=C.INTRA_FOLDS[k]["test"])
+        return [dict(group=f"fold{k}", run=f"intra{k}_{method}", fold=k, test=C.intra_fold(k)["test"])
                 for k in args.folds]
     test = args.objects or (TINY_TEST if args.preset == "tiny" else C.INTER_TEST)
     return [dict(group="inter", run=f"inter_{method}", test=test)]

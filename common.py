@@ -185,6 +185,18 @@ PAPER_OBJECTS: dict[str, str | None] = {
 MUGS = ["Mug A", "Mug B", "Mug C", "Mug D"]
 # Intra-class (Sec. V): leave-one-out over the 4 mugs -> 4 folds of 3 train / 1 test.
 INTRA_FOLDS = [{"train": [m for m in MUGS if m != test], "test": [test]} for test in MUGS]
+
+
+def intra_fold(k: int) -> dict:
+    """Fold k's {"train": 3 mugs, "test": [the held-out mug]}; a bad k is a user error."""
+    if not 0 <= k < len(INTRA_FOLDS):
+        raise DVKError(f"--fold {k}: the intra benchmark has folds 0..{len(INTRA_FOLDS) - 1}")
+    return INTRA_FOLDS[k]
+
+
+def default_references(benchmark: str, fold: int) -> Path:
+    """Where stage 03 writes, and stage 04 reads, a split's references."""
+    return Path("features") / (f"references_intra{fold}.npz" if benchmark == "intra" else "references.npz")
 # Inter-class (Sec. V): train on the yellow mug, the pan and the screwdriver; test on the rest.
 INTER_TRAIN = ["Mug D", "Pan", "Screwdriver"]
 INTER_TEST = [name for name in PAPER_OBJECTS if name not in INTER_TRAIN]  # 21 unseen objects
