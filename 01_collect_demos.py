@@ -10,6 +10,8 @@ grasp; DESIGN.md). Each episode records the camera image, the proprioception and
     python 01_collect_demos.py --preset paper                 # 6 training objects x 60 demos
     python 01_collect_demos.py --objects "Mug D" Pan --demos 10
     python 01_collect_demos.py --ceiling --objects "Mug A" Pan  # expert success over 50 even yaws
+    python 01_collect_demos.py --teleop keyboard --objects "Mug D" --demos 5   # a person's demos (README)
+    python 01_collect_demos.py --preset tiny --export-hdf5     # + demos/<folder>.hdf5, robomimic's layout
 
 Writes demos/<folder>.npz:
     images        uint8   T x H x W x 3   camera frames, upright
@@ -18,6 +20,7 @@ Writes demos/<folder>.npz:
     episode_starts int64  E + 1           frame offsets: episode e is [starts[e], starts[e+1])
     yaw, xy, grasp_point, grasp_level     per episode: placement and the expert's grasp
     seed, image_size, camera, object, control_hz
+    source        str     E               "scripted" or "teleop" per episode (absent: all scripted)
 and demos/<folder>_contact.png, a contact sheet of demo frames. --ceiling writes
 results/expert_ceiling.json instead: the benchmark's ceiling, printed beside every result.
 """
@@ -45,6 +48,12 @@ def parse_args():
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
     p.add_argument("--results", type=Path, default=Path("results"), help="where --ceiling writes its JSON")
+    # demonstration files (common.py "Demonstration files"): a person's demos, robomimic's HDF5 layout
+    p.add_argument("--teleop", choices=["keyboard", "spacemouse"], help="a person drives the arm (robosuite.devices) "
+                   "watching the camera; lifts are appended to <out>/<folder>.npz with source=teleop")
+    p.add_argument("--teleop-sensitivity", type=float, default=1.0, help="--teleop: the device's position gain")
+    p.add_argument("--export-hdf5", nargs="?", const="", metavar="PATH", help="also write each npz as robomimic "
+                   "HDF5 beside it (<out>/<folder>.hdf5, or PATH for one object); an existing npz is not recollected")
     return p.parse_args()
 
 
@@ -154,6 +163,12 @@ def main():
         measure_ceiling(names, args.ceiling_yaws, args.results, args.seed)
         return
     out = C.ensure_writable_dir(args.out)
+    if args.teleop:                                              # a person's demos (common.record_teleop)
+        C.record_teleop(args.teleop, args.objects or [], out, args.demos or 1, args.image_size or preset["image_size"],
+                        args.seed, args.teleop_sensitivity, keep_size=args.image_size is None)
+        if args.export_hdf5 is not None:
+            C.export_hdf5(out, folders[:1], args.export_hdf5)
+        return
     n_demos = args.demos or preset["demos"]
     image_size = args.image_size or preset["image_size"]
     C.seed_everything(args.seed)
@@ -173,6 +188,8 @@ def main():
         print(f"{name:>12}: {s['attempts']} attempts, {s['successes']} successes, {s['frames']} frames, "
               f"{s['seconds']:.0f} s ({1000 * s['seconds'] / max(s['frames'], 1):.0f} ms/frame; "
               f"one {image_size}px render {s['render_ms']:.0f} ms)")
+    if args.export_hdf5 is not None:                             # robomimic's layout, beside each npz
+        C.export_hdf5(out, folders, args.export_hdf5)
 
 
 if __name__ == "__main__":

@@ -77,7 +77,8 @@ def parse_args():
     p.add_argument("--benchmark", choices=["inter", "intra"], default="inter", help="which split's training objects")
     p.add_argument("--fold", type=int, default=0, help="intra only: fold 0..3 (test mug A..D left out)")
     p.add_argument("--objects", nargs="+", help="training objects; default: the split's (tiny: the tiny preset's)")
-    p.add_argument("--demos", type=Path, default=Path("demos"), help="stage 01's <folder>.npz (proprio, actions, images)")
+    p.add_argument("--demos", type=Path, default=Path("demos"), help="stage 01's <folder>.npz (proprio, "
+                   "actions, images) or <folder>.hdf5, or one robomimic .hdf5 file (01 --export-hdf5)")
     p.add_argument("--features", type=Path, default=Path("features"), help="stage 02's <folder>.npz (keys, cls, gem)")
     p.add_argument("--references", type=Path, help="stage 03's references; default features/references.npz "
                    "(intra: features/references_intra<fold>.npz)")
@@ -139,7 +140,7 @@ def build_dataset(names, args, refs, resize):
     obs, proprio, actions, starts, cam = [], [], [], [0], set()
     for name in names:
         folder = C.folder_name(name)
-        demo = C.load_npz(args.demos / f"{folder}.npz", f'python 01_collect_demos.py --objects "{name}"')
+        demo = C.load_demos(args.demos, name)                                     # npz or robomimic HDF5
         obs.append(visual_state(name, folder, demo, args, refs, resize))
         proprio.append(torch.as_tensor(demo["proprio"], dtype=torch.float32))   # T x 9
         actions.append(torch.as_tensor(demo["actions"], dtype=torch.float32))   # T x 4
@@ -185,7 +186,7 @@ def main():
     for k in ("epochs", "eval_every", "eval_rollouts"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
-    names = training_objects(args)
+    names = C.demo_objects(args.demos, args.objects) or training_objects(args)   # an .hdf5: its object
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold)
     refs = load_references(args.references)

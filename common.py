@@ -6,6 +6,7 @@ Pre-Trained Representations"). Each numbered stage script imports from here:
   environment  Panda + OSC_POSITION grasp-and-lift task with one fixed RGB camera (Sec. V "Task")
   expert       a privileged scripted grasp expert that stands in for the paper's spacemouse demos
   io           presets, atomic .npz writes, one-line user errors, seeding
+  demo files   npz <-> robomimic HDF5 (01 --export-hdf5; 02/04 read either), teleoperation (01 --teleop)
 
 Read top to bottom; every function is used by at least one stage script or test.
 """
@@ -15,6 +16,7 @@ import contextlib
 import difflib
 import hashlib
 import importlib.util
+import io
 import json
 import logging
 import math
@@ -149,6 +151,433 @@ PRESETS = {
 # image_size: camera pixels; vit_image_size: the ViT's input (112 px = 8 x 8 patches keeps CI fast,
 # 224 = 16 x 16 as in the paper); cluster_every: every k-th frame goes into the bag of features
 # (the paper clusters all J images; every 8th keeps the paper bag near 1M x 384).
+
+
+# ---------------------------------------------------------------------------------------------
+# Demonstration files: npz <-> robomimic HDF5, teleoperation (01_collect_demos.py --teleop,
+# --export-hdf5; stages 02 and 04 read either file through load_demos)
+# ---------------------------------------------------------------------------------------------
+# robomimic's layout (its SequenceDataset reads it; robosuite's collect_human_demonstrations +
+# robomimic's conversion scripts write it):
+#   data.attrs  env_args (JSON: env_name, env_version, type = 1 robosuite, env_kwargs), total
+#   data/demo_<i>/obs/<camera>_image        T x H x W x 3 uint8, upright (robomimic flips MuJoCo's rows)
+#   data/demo_<i>/obs/robot0_eef_pos (T x 3), robot0_eef_quat (T x 4), robot0_gripper_qpos (T x 2)
+#   data/demo_<i>/next_obs/...               the same keys one step later (last step repeated)
+#   data/demo_<i>/actions T x 4, rewards T, dones T; attrs num_samples = T
+#   mask/train, mask/valid                   demo names (bytes) of the train/validation split
+# What only this project uses rides along as "dvk_<field>" attributes (per demo: yaw, xy, grasp,
+# source; per file: seed, camera, ...), so npz -> HDF5 -> npz gives back every array unchanged.
+
+HDF5_ENV_NAME = "DVKGraspLift"   # env_args["env_name"] of our files; another name is another task
+ROBOSUITE_ENV_TYPE = 1           # robomimic's EnvType.ROBOSUITE_TYPE
+PROPRIO_KEYS = (("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2))  # = proprio_from_obs
+FRAME_FIELDS = ("images", "proprio", "actions")      # T-long arrays of a demos npz
+SOURCES = ("scripted", "teleop")
+VALID_FRACTION = 0.1             # robomimic's split_train_val default (val_ratio)
+
+
+def demo_sources(demo: dict) -> np.ndarray:
+    """Per-episode origin ("scripted" or "teleop"); demos written before the field existed are scripted."""
+    E = len(demo["episode_starts"]) - 1
+    return np.asarray(demo["source"]) if "source" in demo else np.full(E, "scripted")
+
+
+def _episode_fields(demo: dict) -> list[str]:
+    """Keys of a demos dict that hold one value per episode (yaw, xy, grasp_point, source, ...)."""
+    E = len(demo["episode_starts"]) - 1
+    return [k for k, v in demo.items() if k not in FRAME_FIELDS and k != "episode_starts"
+            and np.ndim(v) >= 1 and len(v) == E]
+
+
+def hdf5_env_args(folder: str, image_size: int) -> dict:
+    """robomimic's env metadata for our task: what make_env builds (robosuite.make kwargs)."""
+    _import_robosuite()
+    import robosuite
+
+    return dict(env_name=HDF5_ENV_NAME, env_version=robosuite.__version__, type=ROBOSUITE_ENV_TYPE,
+                env_kwargs=dict(object_name=folder, robots=["Panda"], controller_configs=osc_position_config(),
+                                use_camera_obs=True, has_renderer=False, has_offscreen_renderer=True,
+                                camera_names=[CAMERA_NAME], camera_heights=image_size, camera_widths=image_size,
+                                camera_depths=False, control_freq=CONTROL_HZ, horizon=HORIZON, ignore_done=True,
+                                reward_shaping=False))
+
+
+def save_hdf5(path: Path, demo: dict, seed: int = 0) -> None:
+    """Write a demos dict (the npz layout) as a robomimic HDF5 file, atomically."""
+    import h5py
+
+    starts, images = demo["episode_starts"], demo["images"]
+    E, S = len(starts) - 1, int(images.shape[1])
+    per_episode = [k for k in _episode_fields(demo)]
+    sources = demo_sources(demo)
+    names = [f"demo_{e}" for e in range(E)]
+    n_valid = max(1, int(VALID_FRACTION * E)) if E >= 2 else 0
+    valid = set(np.random.default_rng(seed).permutation(E)[:n_valid].tolist())
+    folder = str(demo["object"])
+
+    def write(tmp):
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            data.attrs["env_args"] = json.dumps(hdf5_env_args(folder, S), indent=4)
+            data.attrs["total"] = int(starts[-1])
+            for k, v in demo.items():                      # file-level fields: seed, camera, object, ...
+                if k not in FRAME_FIELDS and k != "episode_starts" and k not in per_episode:
+                    data.attrs[f"dvk_{k}"] = str(v) if np.asarray(v).dtype.kind == "U" else v
+            for e, name in enumerate(names):
+                ep = slice(starts[e], starts[e + 1])
+                T = int(starts[e + 1] - starts[e])
+                g = data.create_group(name)
+                g.attrs["num_samples"] = T
+                obs = {f"{CAMERA_NAME}_image": images[ep]}  # T x S x S x 3, upright
+                i = 0
+                for key, d in PROPRIO_KEYS:                  # proprio T x 9 -> pos 3, quat 4, gripper 2
+                    obs[key] = demo["proprio"][ep, i:i + d]
+                    i += d
+                for key, v in obs.items():
+                    z = dict(compression="gzip", compression_opts=4) if v.ndim == 4 else {}
+                    g.create_dataset(f"obs/{key}", data=v, **z)
+                    g.create_dataset(f"next_obs/{key}", data=np.concatenate([v[1:], v[-1:]]), **z)
+                g.create_dataset("actions", data=demo["actions"][ep])             # T x 4
+                done = np.zeros(T, dtype=np.int64)
+                done[-1] = 1                                  # every kept episode ends in a lift
+                g.create_dataset("rewards", data=done.astype(np.float64))
+                g.create_dataset("dones", data=done)
+                g.attrs["dvk_source"] = str(sources[e])
+                for k in per_episode:
+                    if k != "source":
+                        v = demo[k][e]
+                        g.attrs[f"dvk_{k}"] = str(v) if np.asarray(v).dtype.kind == "U" else v
+            f.create_dataset("mask/train", data=np.array([n for e, n in enumerate(names) if e not in valid], dtype="S"))
+            f.create_dataset("mask/valid", data=np.array([n for e, n in enumerate(names) if e in valid], dtype="S"))
+    write_atomic(path, write)
+
+
+def _attr_value(v):
+    """An HDF5 attribute back as the npz value it was written from (str -> np.str_)."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    return np.str_(v) if isinstance(v, str) else v
+
+
+def load_hdf5(path: Path) -> dict:
+    """Read a robomimic HDF5 file of our task into the npz layout (see 01_collect_demos.py). A
+    file of another env, or one lacking a key, ends in one line naming what is wrong."""
+    import h5py
+
+    path = Path(path)
+    fix = "export ours with `python 01_collect_demos.py --export-hdf5`"
+    try:
+        f = h5py.File(path, "r")
+    except FileNotFoundError:
+        raise DVKError(f"{path} not found; run `python 01_collect_demos.py --export-hdf5 {path}` first")
+    except OSError as e:
+        raise DVKError(f"{path} is not an HDF5 file ({e}); {fix}")
+    with f:
+        if "data" not in f or "env_args" not in f["data"].attrs:
+            what = "the data group" if "data" not in f else "data.attrs['env_args']"
+            raise DVKError(f"{path} lacks {what}: not a robomimic demonstration file; {fix}")
+        try:
+            env_args = json.loads(f["data"].attrs["env_args"])
+        except (TypeError, ValueError):
+            raise DVKError(f"{path}: data.attrs['env_args'] is not JSON; {fix}")
+        env = env_args.get("env_name")
+        if env != HDF5_ENV_NAME:
+            raise DVKError(f"{path} holds demonstrations of env {env!r}, not {HDF5_ENV_NAME!r} (this project's "
+                           f"Panda grasp-and-lift, OSC_POSITION, camera {CAMERA_NAME!r}); {fix}")
+        folder = env_args.get("env_kwargs", {}).get("object_name")
+        if not folder:
+            raise DVKError(f"{path}: env_args['env_kwargs'] lacks 'object_name' (the GSO folder); {fix}")
+        demos = sorted((k for k in f["data"] if k.startswith("demo_")), key=lambda k: int(k[5:]))
+        if not demos:
+            raise DVKError(f"{path} has no data/demo_<i> groups; {fix}")
+        image_key = f"{CAMERA_NAME}_image"
+        need = [f"obs/{image_key}", *(f"obs/{k}" for k, _ in PROPRIO_KEYS), "actions"]
+        images, proprio, actions, starts, per_episode = [], [], [], [0], {}
+        for name in demos:
+            g = f["data"][name]
+            missing = [k for k in need if k not in g] + ([] if "num_samples" in g.attrs else ["attrs['num_samples']"])
+            if missing:
+                raise DVKError(f"{path}: data/{name} lacks {', '.join(missing)}; {fix}")
+            T = int(g.attrs["num_samples"])
+            img, act = g[f"obs/{image_key}"], g["actions"]
+            pro = [g[f"obs/{k}"] for k, _ in PROPRIO_KEYS]
+            shapes_ok = (img.dtype == np.uint8 and img.ndim == 4 and img.shape[0] == T and img.shape[3] == 3
+                         and act.shape == (T, 4) and all(p.shape == (T, d) for p, (_, d) in zip(pro, PROPRIO_KEYS)))
+            if not shapes_ok:
+                raise DVKError(f"{path}: data/{name} has num_samples {T} but {image_key} {img.dtype} {img.shape}, "
+                               f"actions {act.shape}, {', '.join(f'{k} {p.shape}' for p, (k, _) in zip(pro, PROPRIO_KEYS))} "
+                               f"(want T x S x S x 3 uint8, T x 4, T x 3/4/2)")
+            images.append(img[()])
+            proprio.append(np.concatenate([p[()] for p in pro], axis=1).astype(np.float32))   # T x 9
+            actions.append(act[()].astype(np.float32))
+            starts.append(starts[-1] + T)
+            for k, v in g.attrs.items():
+                if k.startswith("dvk_"):
+                    per_episode.setdefault(k[4:], []).append(_attr_value(v))
+        sizes = {im.shape[1:] for im in images}
+        if len(sizes) != 1:
+            raise DVKError(f"{path}: the demos' images differ in size {sorted(sizes)}")
+        demo = dict(images=np.concatenate(images), proprio=np.concatenate(proprio), actions=np.concatenate(actions),
+                    episode_starts=np.asarray(starts, dtype=np.int64))
+        for k, vs in per_episode.items():
+            if len(vs) != len(demos):
+                raise DVKError(f"{path}: attrs['dvk_{k}'] is on {len(vs)} of {len(demos)} demos")
+            demo[k] = np.asarray(vs)
+        for k, v in f["data"].attrs.items():
+            if k.startswith("dvk_"):
+                demo[k[4:]] = _attr_value(v)
+    demo.setdefault("object", np.str_(folder))
+    demo.setdefault("image_size", np.int64(images[0].shape[1]))
+    demo.setdefault("control_hz", np.int64(env_args.get("env_kwargs", {}).get("control_freq", CONTROL_HZ)))
+    demo.setdefault("source", demo_sources(demo))
+    if str(demo["object"]) != folder:
+        raise DVKError(f"{path}: dvk_object {demo['object']!r} disagrees with env_kwargs object_name {folder!r}")
+    return demo
+
+
+def is_hdf5(path: Path) -> bool:
+    return Path(path).suffix.lower() in (".hdf5", ".h5")
+
+
+def demo_objects(demos: Path, names: list[str] | None) -> list[str] | None:
+    """The objects a stage works on when --demos is one HDF5 file: the file's own object (a
+    different --objects is an error). A folder of demos leaves the names as they are."""
+    if not is_hdf5(demos):
+        return names
+    import h5py
+
+    try:
+        with h5py.File(demos, "r") as f:
+            folder = json.loads(f["data"].attrs["env_args"])["env_kwargs"]["object_name"]
+    except (OSError, KeyError, TypeError, ValueError):
+        folder = str(load_hdf5(demos)["object"])     # ends in load_hdf5's one-line error
+    if names and [folder_name(n) for n in names] != [folder]:
+        raise DVKError(f"{demos} holds demos of {display_name(folder)!r} only, not {', '.join(map(repr, names))}; "
+                       f"drop --objects or pass a folder of demos")
+    return [display_name(folder)]
+
+
+def demo_path(demos: Path, folder: str) -> Path:
+    """Where an object's demos are: the HDF5 file itself, else <folder>.npz, else <folder>.hdf5."""
+    demos = Path(demos)
+    if is_hdf5(demos) or demos.suffix == ".npz":
+        return demos
+    npz = demos / f"{folder}.npz"
+    return npz if npz.exists() or not (demos / f"{folder}.hdf5").exists() else demos / f"{folder}.hdf5"
+
+
+def load_demos(demos: Path, name: str) -> dict:
+    """An object's demonstrations in the npz layout, from stage 01's npz or a robomimic HDF5 file
+    (--demos is a folder of <folder>.npz / <folder>.hdf5, or one .hdf5 file)."""
+    folder = folder_name(name)
+    path = demo_path(demos, folder)
+    if not is_hdf5(path):
+        return load_npz(path, f'python 01_collect_demos.py --objects "{name}" --out {path.parent}')
+    demo = load_hdf5(path)
+    if str(demo["object"]) != folder:
+        raise DVKError(f"{path} holds demos of {display_name(str(demo['object']))!r}, not {name!r}")
+    return demo
+
+
+def export_hdf5(out_dir: Path, folders: list[str], target: str) -> list[Path]:
+    """01 --export-hdf5 [PATH]: each object's npz -> <out>/<folder>.hdf5 beside it (or PATH for one object)."""
+    if target and len(folders) != 1:
+        raise DVKError(f"--export-hdf5 {target} names one file but there are {len(folders)} objects; "
+                       f"pass --objects with one object, or --export-hdf5 alone (writes <folder>.hdf5 beside each npz)")
+    written = []
+    for folder in folders:
+        src = Path(out_dir) / f"{folder}.npz"
+        dst = Path(target) if target else src.with_suffix(".hdf5")
+        demo = load_npz(src, f'python 01_collect_demos.py --objects "{display_name(folder)}" --out {out_dir}')
+        save_hdf5(dst, demo)
+        E = len(demo["episode_starts"]) - 1
+        print(f"wrote {dst}: {E} demos ({', '.join(f'{(demo_sources(demo) == s).sum()} {s}' for s in SOURCES)}), "
+              f"{int(demo['episode_starts'][-1])} frames, robomimic layout")
+        written.append(dst)
+    return written
+
+
+def _fill(like: np.ndarray, n: int) -> np.ndarray:
+    """n placeholder rows for a per-episode field an episode does not have (NaN, or "" for text)."""
+    like = np.asarray(like)
+    if like.dtype.kind == "U":
+        return np.full((n, *like.shape[1:]), "", dtype=like.dtype)
+    return np.full((n, *like.shape[1:]), np.nan)
+
+
+def merge_demos(old: dict | None, new: dict) -> dict:
+    """Episodes of `new` appended to `old` (both in the npz layout); per-episode fields one side
+    lacks are filled (teleop has no expert grasp: NaN; old files have no source: "scripted")."""
+    if old is None:
+        return new
+    if int(old["image_size"]) != int(new["image_size"]) or str(old["object"]) != str(new["object"]):
+        raise DVKError(f"cannot add {new['object']} demos at {int(new['image_size'])} px to a file of "
+                       f"{old['object']} at {int(old['image_size'])} px; pass --image-size {int(old['image_size'])} "
+                       f"or another --out")
+    old = {**old, "source": demo_sources(old)}
+    E_old, E_new = len(old["episode_starts"]) - 1, len(new["episode_starts"]) - 1
+    merged = {k: v for k, v in old.items() if k not in _episode_fields(old)}   # file-level: from old
+    for k in FRAME_FIELDS:
+        merged[k] = np.concatenate([old[k], new[k]])
+    merged["episode_starts"] = np.concatenate([old["episode_starts"], old["episode_starts"][-1] + new["episode_starts"][1:]])
+    fields = _episode_fields(old) + [k for k in _episode_fields(new) if k not in old]
+    for k in fields:
+        a = old[k] if k in old else _fill(new[k], E_old)
+        b = new[k] if k in new else _fill(old[k], E_new)
+        merged[k] = np.concatenate([a, b.astype(a.dtype) if a.dtype.kind != "U" else b])
+    return merged
+
+
+# --- teleoperation: a person drives the arm through robosuite's device classes ------------------
+
+TELEOP_STEPS = 1200      # 60 s at 20 Hz per attempt (the scripted expert needs ~100 steps)
+TELEOP_TITLE = "DVK teleop"
+
+
+def teleop_placement(seed: int, episode: int) -> tuple[float, np.ndarray]:
+    """Object yaw (uniform over 360 deg) and xy jitter of a teleoperated episode, as for the expert."""
+    rng = np.random.default_rng([seed, episode])
+    return float(rng.uniform(0, 2 * np.pi)), rng.uniform(-0.01, 0.01, 2)
+
+
+def open_device(kind: str, env, sensitivity: float):
+    """robosuite's own Keyboard (pynput, needs an X display) or SpaceMouse (hidapi)."""
+    if kind == "keyboard" and not os.environ.get("DISPLAY"):
+        raise DVKError("--teleop keyboard needs a desktop session: DISPLAY is unset (the key listener and the "
+                       "camera window use X11)")
+    _import_robosuite()
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):     # robosuite.devices prints when hid is absent
+            import robosuite.devices  # noqa: F401
+        if kind == "keyboard":
+            from robosuite.devices.keyboard import Keyboard
+            return Keyboard(env=env, pos_sensitivity=sensitivity)
+        from robosuite.devices.spacemouse import SpaceMouse
+        return SpaceMouse(env=env, pos_sensitivity=sensitivity)
+    except ImportError as e:
+        raise DVKError(f"--teleop {kind}: {e}".split("\n")[0] + ("; pip install hidapi" if kind == "spacemouse" else ""))
+    except OSError as e:
+        raise DVKError(f"--teleop {kind}: {e} (is a 3Dconnexion SpaceMouse plugged in?)")
+
+
+def device_action(device) -> np.ndarray | None:
+    """The device's state as our OSC_POSITION action (dx, dy, dz, grip) in [-1, 1], scaled by the
+    device class's own gains; None when the person asked for a reset (keyboard: q)."""
+    state = device.get_controller_state()
+    if state["reset"]:
+        return None
+    dpos, _ = device._postprocess_device_outputs(np.asarray(state["dpos"], dtype=float), np.zeros(3))
+    return np.concatenate([np.clip(dpos, -1, 1), [1.0 if state["grasp"] else -1.0]]).astype(np.float32)
+
+
+class LiveView:
+    """The camera image in a matplotlib window, refreshed every step; the title carries the status
+    line (object, step, eef position, gripper) so the person sees what is recorded."""
+
+    def __init__(self):
+        import matplotlib.pyplot as plt
+
+        try:
+            plt.switch_backend("TkAgg")
+        except ImportError as e:
+            raise DVKError(f"the teleop window needs Tk ({e}); apt-get install python3-tk")
+        for k in plt.rcParams:                    # the keys drive the robot, not matplotlib (q, s, o, p, ...)
+            if k.startswith("keymap."):
+                plt.rcParams[k] = []
+        self.plt, self.closed = plt, False
+        self.fig, self.ax = plt.subplots(figsize=(5, 5.3))
+        self.ax.axis("off")
+        self.im = None
+        self.fig.canvas.mpl_connect("close_event", lambda _: setattr(self, "closed", True))
+        plt.show(block=False)
+
+    def show(self, image: np.ndarray, status: str) -> None:
+        if self.im is None:
+            self.im = self.ax.imshow(image)
+        else:
+            self.im.set_data(image)
+        self.ax.set_title(status, fontsize=8)
+        self.fig.canvas.manager.set_window_title(f"{TELEOP_TITLE}: {status}")
+        self.fig.canvas.draw_idle()
+        self.fig.canvas.flush_events()
+
+    def close(self) -> None:
+        self.plt.close(self.fig)
+
+
+def record_teleop(kind: str, names: list[str], out_dir: Path, n_demos: int, image_size: int, seed: int,
+                  sensitivity: float = 1.0, keep_size: bool = True, max_steps: int = TELEOP_STEPS) -> Path:
+    """01 --teleop: a person drives the arm at the control rate while watching the camera; each
+    episode that lifts the object is appended to <out>/<folder>.npz (source "teleop") at once, so a
+    crash loses at most the episode in progress. Attempts end on success, on the reset key, or
+    after max_steps; closing the window stops. keep_size: record at the existing file's image size."""
+    if len(names) != 1:
+        raise DVKError(f"--teleop records one object at a time; pass --objects with one name (got {len(names)})")
+    name = names[0]
+    folder = resolve_object(name).name
+    path = Path(out_dir) / f"{folder}.npz"
+    old = load_npz(path, "") if path.exists() else None
+    if old is not None and keep_size:                     # added demos match the file's camera size
+        image_size = int(old["image_size"])
+    env = make_env(name, image_size=image_size, render=True, seed=seed)
+    device = open_device(kind, env, sensitivity)
+    view = LiveView()
+    kept, attempt = 0, 0
+    period = 1.0 / CONTROL_HZ
+    print(f"teleop {kind}: {n_demos} demo(s) of {display_name(folder)} -> {path}; an attempt ends on a lift "
+          f"(kept), on the reset key or after {max_steps} steps (discarded); close the window to stop", flush=True)
+    try:
+        while kept < n_demos and not view.closed:
+            E_before = 0 if old is None else len(old["episode_starts"]) - 1
+            yaw, xy = teleop_placement(seed, E_before + attempt)
+            attempt += 1
+            env.set_next_placement(yaw, xy)
+            obs = env.reset()
+            device.start_control()
+            images, proprio, actions, outcome = [], [], [], "timeout"
+            t_next = time.perf_counter()
+            for t in range(max_steps):
+                action = device_action(device)
+                if action is None:
+                    outcome = "reset"
+                    break
+                frame = image_from_obs(obs)                                  # S x S x 3, upright
+                eef = obs["robot0_eef_pos"]
+                view.show(frame, f"{display_name(folder)} demo {kept + 1}/{n_demos} step {t}/{max_steps} "
+                                 f"yaw {np.degrees(yaw):.0f} eef {eef[0]:+.3f} {eef[1]:+.3f} {eef[2]:+.3f} "
+                                 f"gripper {'closed' if action[3] > 0 else 'open'}")
+                if view.closed:
+                    outcome = "closed"
+                    break
+                images.append(frame)
+                proprio.append(proprio_from_obs(obs))
+                actions.append(action)
+                obs, _, _, _ = env.step(action)
+                if env._check_success():
+                    outcome = "lifted"
+                    break
+                t_next += period                                              # real time: 20 Hz
+                time.sleep(max(0.0, t_next - time.perf_counter()))
+            if outcome != "lifted":
+                print(f"attempt {attempt}: {outcome} after {len(actions)} steps, discarded", flush=True)
+                continue
+            new = dict(images=np.stack(images).astype(np.uint8), proprio=np.stack(proprio),
+                       actions=np.stack(actions), episode_starts=np.array([0, len(actions)], dtype=np.int64),
+                       yaw=np.array([yaw]), xy=xy[None], source=np.array(["teleop"]),
+                       seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(folder),
+                       control_hz=np.int64(CONTROL_HZ), camera=np.str_(json.dumps(camera_spec())))
+            old = merge_demos(old, new)
+            save_npz_atomic(path, **old)
+            kept += 1
+            print(f"attempt {attempt}: lifted in {len(actions)} steps, saved demo {kept}/{n_demos} -> {path} "
+                  f"({len(old['episode_starts']) - 1} demos, {(demo_sources(old) == 'teleop').sum()} teleop)", flush=True)
+    finally:
+        view.close()
+        env.close()
+        listener = getattr(device, "listener", None)
+        if listener is not None:
+            listener.stop()
+    return path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -473,17 +902,21 @@ def make_env(name: str, image_size: int = 128, render: bool = True, seed: int = 
     """The one place an environment is created. render=False skips the camera (the expert's
     success sweep does not need images)."""
     _import_robosuite()
-    from robosuite.controllers import load_part_controller_config
-    from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
-
-    # OSC_POSITION wraps as a composite config in robosuite 1.5; the part config alone fails.
-    part = load_part_controller_config(default_controller="OSC_POSITION")
-    controller = refactor_composite_controller_config(part, "Panda", ["right"])
-    return GraspLiftEnv(object_name=name, robots="Panda", controller_configs=controller,
+    return GraspLiftEnv(object_name=name, robots="Panda", controller_configs=osc_position_config(),
                         use_camera_obs=render, has_renderer=False, has_offscreen_renderer=render,
                         camera_names=CAMERA_NAME, camera_heights=image_size, camera_widths=image_size,
                         control_freq=CONTROL_HZ, horizon=HORIZON, ignore_done=True, hard_reset=False,
                         seed=seed)
+
+
+def osc_position_config() -> dict:
+    """Panda's controller: OSC_POSITION, wrapped as a composite config (robosuite 1.5 needs that)."""
+    _import_robosuite()
+    from robosuite.controllers import load_part_controller_config
+    from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
+
+    return refactor_composite_controller_config(load_part_controller_config(default_controller="OSC_POSITION"),
+                                                "Panda", ["right"])
 
 
 def _grasp_lift_env_class():
