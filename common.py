@@ -259,64 +259,76 @@ def _attr_value(v):
     return np.str_(v) if isinstance(v, str) else v
 
 
-def load_hdf5(path: Path) -> dict:
-    """Read a robomimic HDF5 file of our task into the npz layout (see 01_collect_demos.py). A
-    file of another env, or one lacking a key, ends in one line naming what is wrong."""
+HDF5_FIX = "export ours with `python 01_collect_demos.py --export-hdf5`"
+
+
+@contextlib.contextmanager
+def open_hdf5(path: Path):
+    """Open a demonstrations file and check its layout from the metadata alone (no frames read):
+    yields (file, env_args, object folder, demo names in order). Another env, a missing key or a
+    wrong shape ends in one line naming it."""
     import h5py
 
     path = Path(path)
-    fix = "export ours with `python 01_collect_demos.py --export-hdf5`"
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:
         raise DVKError(f"{path} not found; run `python 01_collect_demos.py --export-hdf5 {path}` first")
     except OSError as e:
-        raise DVKError(f"{path} is not an HDF5 file ({e}); {fix}")
+        raise DVKError(f"{path} is not an HDF5 file ({e}); {HDF5_FIX}")
     with f:
         if "data" not in f or "env_args" not in f["data"].attrs:
             what = "the data group" if "data" not in f else "data.attrs['env_args']"
-            raise DVKError(f"{path} lacks {what}: not a robomimic demonstration file; {fix}")
+            raise DVKError(f"{path} lacks {what}: not a robomimic demonstration file; {HDF5_FIX}")
         try:
             env_args = json.loads(f["data"].attrs["env_args"])
         except (TypeError, ValueError):
-            raise DVKError(f"{path}: data.attrs['env_args'] is not JSON; {fix}")
+            raise DVKError(f"{path}: data.attrs['env_args'] is not JSON; {HDF5_FIX}")
         env = env_args.get("env_name")
         if env != HDF5_ENV_NAME:
             raise DVKError(f"{path} holds demonstrations of env {env!r}, not {HDF5_ENV_NAME!r} (this project's "
-                           f"Panda grasp-and-lift, OSC_POSITION, camera {CAMERA_NAME!r}); {fix}")
+                           f"Panda grasp-and-lift, OSC_POSITION, camera {CAMERA_NAME!r}); {HDF5_FIX}")
         folder = env_args.get("env_kwargs", {}).get("object_name")
         if not folder:
-            raise DVKError(f"{path}: env_args['env_kwargs'] lacks 'object_name' (the GSO folder); {fix}")
-        demos = sorted((k for k in f["data"] if k.startswith("demo_")), key=lambda k: int(k[5:]))
+            raise DVKError(f"{path}: env_args['env_kwargs'] lacks 'object_name' (the GSO folder); {HDF5_FIX}")
+        demos = sorted((k for k in f["data"] if re.fullmatch(r"demo_\d+", k)), key=lambda k: int(k[5:]))
         if not demos:
-            raise DVKError(f"{path} has no data/demo_<i> groups; {fix}")
+            raise DVKError(f"{path} has no data/demo_<i> groups; {HDF5_FIX}")
         image_key = f"{CAMERA_NAME}_image"
         need = [f"obs/{image_key}", *(f"obs/{k}" for k, _ in PROPRIO_KEYS), "actions"]
-        images, proprio, actions, starts, per_episode = [], [], [], [0], {}
+        sizes = set()
         for name in demos:
             g = f["data"][name]
             missing = [k for k in need if k not in g] + ([] if "num_samples" in g.attrs else ["attrs['num_samples']"])
             if missing:
-                raise DVKError(f"{path}: data/{name} lacks {', '.join(missing)}; {fix}")
+                raise DVKError(f"{path}: data/{name} lacks {', '.join(missing)}; {HDF5_FIX}")
             T = int(g.attrs["num_samples"])
             img, act = g[f"obs/{image_key}"], g["actions"]
             pro = [g[f"obs/{k}"] for k, _ in PROPRIO_KEYS]
-            shapes_ok = (img.dtype == np.uint8 and img.ndim == 4 and img.shape[0] == T and img.shape[3] == 3
-                         and act.shape == (T, 4) and all(p.shape == (T, d) for p, (_, d) in zip(pro, PROPRIO_KEYS)))
-            if not shapes_ok:
+            if not (img.dtype == np.uint8 and img.ndim == 4 and img.shape[0] == T and img.shape[3] == 3 and T > 0
+                    and act.shape == (T, 4) and all(p.shape == (T, d) for p, (_, d) in zip(pro, PROPRIO_KEYS))):
                 raise DVKError(f"{path}: data/{name} has num_samples {T} but {image_key} {img.dtype} {img.shape}, "
                                f"actions {act.shape}, {', '.join(f'{k} {p.shape}' for p, (k, _) in zip(pro, PROPRIO_KEYS))} "
                                f"(want T x S x S x 3 uint8, T x 4, T x 3/4/2)")
-            images.append(img[()])
-            proprio.append(np.concatenate([p[()] for p in pro], axis=1).astype(np.float32))   # T x 9
-            actions.append(act[()].astype(np.float32))
-            starts.append(starts[-1] + T)
+            sizes.add(img.shape[1:])
+        if len(sizes) != 1:
+            raise DVKError(f"{path}: the demos' images differ in size {sorted(sizes)}")
+        yield f, env_args, folder, demos
+
+
+def load_hdf5(path: Path) -> dict:
+    """Read a robomimic HDF5 file of our task into the npz layout (see 01_collect_demos.py)."""
+    with open_hdf5(path) as (f, env_args, folder, demos):
+        images, proprio, actions, starts, per_episode = [], [], [], [0], {}
+        for name in demos:
+            g = f["data"][name]
+            images.append(g[f"obs/{CAMERA_NAME}_image"][()])                                   # T x S x S x 3
+            proprio.append(np.concatenate([g[f"obs/{k}"][()] for k, _ in PROPRIO_KEYS], axis=1).astype(np.float32))
+            actions.append(g["actions"][()].astype(np.float32))                                 # T x 4
+            starts.append(starts[-1] + int(g.attrs["num_samples"]))
             for k, v in g.attrs.items():
                 if k.startswith("dvk_"):
                     per_episode.setdefault(k[4:], []).append(_attr_value(v))
-        sizes = {im.shape[1:] for im in images}
-        if len(sizes) != 1:
-            raise DVKError(f"{path}: the demos' images differ in size {sorted(sizes)}")
         demo = dict(images=np.concatenate(images), proprio=np.concatenate(proprio), actions=np.concatenate(actions),
                     episode_starts=np.asarray(starts, dtype=np.int64))
         for k, vs in per_episode.items():
@@ -344,13 +356,8 @@ def demo_objects(demos: Path, names: list[str] | None) -> list[str] | None:
     different --objects is an error). A folder of demos leaves the names as they are."""
     if not is_hdf5(demos):
         return names
-    import h5py
-
-    try:
-        with h5py.File(demos, "r") as f:
-            folder = json.loads(f["data"].attrs["env_args"])["env_kwargs"]["object_name"]
-    except (OSError, KeyError, TypeError, ValueError):
-        folder = str(load_hdf5(demos)["object"])     # ends in load_hdf5's one-line error
+    with open_hdf5(demos) as (_, _, folder, _):       # a bad file ends here, before any work
+        pass
     if names and [folder_name(n) for n in names] != [folder]:
         raise DVKError(f"{demos} holds demos of {display_name(folder)!r} only, not {', '.join(map(repr, names))}; "
                        f"drop --objects or pass a folder of demos")
@@ -442,9 +449,6 @@ def teleop_placement(seed: int, episode: int) -> tuple[float, np.ndarray]:
 
 def open_device(kind: str, env, sensitivity: float):
     """robosuite's own Keyboard (pynput, needs an X display) or SpaceMouse (hidapi)."""
-    if kind == "keyboard" and not os.environ.get("DISPLAY"):
-        raise DVKError("--teleop keyboard needs a desktop session: DISPLAY is unset (the key listener and the "
-                       "camera window use X11)")
     _import_robosuite()
     try:
         with contextlib.redirect_stdout(io.StringIO()):     # robosuite.devices prints when hid is absent
@@ -513,6 +517,9 @@ def record_teleop(kind: str, names: list[str], out_dir: Path, n_demos: int, imag
     after max_steps; closing the window stops. keep_size: record at the existing file's image size."""
     if len(names) != 1:
         raise DVKError(f"--teleop records one object at a time; pass --objects with one name (got {len(names)})")
+    if not os.environ.get("DISPLAY"):
+        raise DVKError(f"--teleop {kind} needs a desktop session: DISPLAY is unset (the camera window and the "
+                       f"key listener use X11)")
     name = names[0]
     folder = resolve_object(name).name
     path = Path(out_dir) / f"{folder}.npz"
