@@ -125,7 +125,7 @@ def figure_frames(f: dict, n: int) -> np.ndarray:
 
 
 def demo_images(name: str, folder: str, demos_dir: Path, f: dict) -> np.ndarray:
-    demo = C.load_npz(demos_dir / f"{folder}.npz", f'python 01_collect_demos.py --objects "{name}"')
+    demo = C.load_demos(demos_dir, name)                                      # npz or robomimic HDF5
     if len(demo["images"]) != int(f["frames"]):
         raise C.DVKError(f"{f['path']} was made from {int(f['frames'])} frames but {demos_dir / folder}.npz has "
                          f"{len(demo['images'])}; re-run 02_extract_features.py --objects \"{name}\" --force")

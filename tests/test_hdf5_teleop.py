@@ -198,9 +198,14 @@ def _xdo(display, *args) -> str:
                           text=True, timeout=10).stdout.strip()
 
 
-@pytest.mark.skipif(not (shutil.which("Xvfb") and shutil.which("xdotool")), reason="apt-get install xvfb xdotool")
-def test_keyboard_teleop_records_a_real_episode(tmp_path):
-    demos = tmp_path / "demos"
+@pytest.fixture(scope="module")
+def teleop_pan(tmp_path_factory):
+    """One scripted pan demo (01 --objects Pan --demos 1), then one pan episode driven by keys:
+    01 --teleop keyboard under Xvfb, the keys sent by xdotool from what the window title shows."""
+    if not (shutil.which("Xvfb") and shutil.which("xdotool")):
+        pytest.skip("needs Xvfb and xdotool (apt-get install xvfb xdotool)")
+    tmp = tmp_path_factory.mktemp("teleop")
+    demos = tmp / "demos"
     run_script("01_collect_demos.py", "--preset", "tiny", "--objects", "Pan", "--demos", 1, "--out", demos)
     seed, yaw, target = _pan_grasp(episode=1)          # episode 0 of the file is the scripted one
     xvfb = subprocess.Popen(["Xvfb", "-displayfd", "1", "-screen", "0", "800x600x24", "-nolisten", "tcp"],
@@ -209,8 +214,8 @@ def test_keyboard_teleop_records_a_real_episode(tmp_path):
     try:
         display = ":" + xvfb.stdout.readline().strip()
         teleop = subprocess.Popen([sys.executable, str(ROOT / "01_collect_demos.py"), "--teleop", "keyboard",
-                                   "--objects", "Pan", "--demos", 1, "--out", demos, "--seed", seed,
-                                   "--teleop-sensitivity", SENSITIVITY], cwd=ROOT, text=True,
+                                   "--objects", "Pan", "--demos", "1", "--out", str(demos), "--seed", str(seed),
+                                   "--teleop-sensitivity", str(SENSITIVITY)], cwd=ROOT, text=True,
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "DISPLAY": display})
         deadline, window = time.time() + 300, ""
         while not window and time.time() < deadline and teleop.poll() is None:
@@ -218,7 +223,7 @@ def test_keyboard_teleop_records_a_real_episode(tmp_path):
             time.sleep(0.5)
         assert window, "no teleop window appeared"
         # the 'person': above the handle, down to it, close (space), lift; one key per control step
-        phase, last_step, closed_at, presses, tol = "hover", -1, None, {}, 0.003
+        phase, last_step, closed_at, presses, yaws, tol = "hover", -1, None, {}, set(), 0.003
         while teleop.poll() is None and time.time() < deadline:
             m = TITLE.search(_xdo(display, "getwindowname", window))
             if not m or int(m[1]) == last_step:
@@ -226,7 +231,7 @@ def test_keyboard_teleop_records_a_real_episode(tmp_path):
                 continue
             step, eef = int(m[1]), np.array([float(m[3]), float(m[4]), float(m[5])])
             last_step = step
-            assert abs(int(m[2]) - round(np.degrees(yaw))) <= 1                # the placement the test planned for
+            yaws.add(int(m[2]))
             if phase == "hover":
                 err = target + [0, 0, 0.10] - eef
                 err[2] *= abs(err[2]) > 0.03
@@ -253,23 +258,53 @@ def test_keyboard_teleop_records_a_real_episode(tmp_path):
                 p.kill()
                 p.wait()
     assert teleop.returncode == 0, out[-3000:]
+    return dict(demos=demos, out=out, presses=presses, yaw=yaw, yaws=yaws, tmp=tmp)
+
+
+def test_keyboard_teleop_records_a_real_episode(teleop_pan):
+    out, presses, yaw = teleop_pan["out"], teleop_pan["presses"], teleop_pan["yaw"]
     assert "saved demo 1/1" in out and "2 demos, 1 teleop" in out, out[-3000:]
+    assert teleop_pan["yaws"] == {round(np.degrees(yaw))}                # the placement the test planned for
     assert all(presses.get(k, 0) > 0 for k in ("period", "semicolon")), presses
-    demo = C.load_npz(demos / f"{C.folder_name('Pan')}.npz", "01")
+    demo = C.load_npz(teleop_pan["demos"] / f"{C.folder_name('Pan')}.npz", "01")
     assert list(demo["source"]) == ["scripted", "teleop"]
     s, t = demo["episode_starts"][1], demo["episode_starts"][2]
     act, eef_z = demo["actions"][s:t], demo["proprio"][s:t, 2]
     assert t - s > 30 and demo["images"].shape[1:] == (96, 96, 3)                 # the file's camera size
-    # keyboard actions: one axis at +-0.375 per key press, zero between presses; the gripper toggled once
-    assert set(np.round(np.abs(act[:, :3]), 3).ravel()) <= {0.0, 0.375}
+    # keyboard actions: +-0.375 on an axis per key press in that step (two presses in one step: 0.75),
+    # zero between presses; every press the test sent reached the recording (bar the last few after the
+    # lift, when the episode had ended); the gripper toggled once
+    mag = np.abs(act[:, :3])
+    assert np.isin(np.round(mag, 3), [0.0, 0.375, 0.75, 1.0]).all()
+    sent, recorded = sum(n for k, n in presses.items()), int(np.round(mag / 0.375).sum())
+    assert sent - 5 <= recorded <= sent, (sent, recorded)
     assert act[0, 3] == -1.0 and act[-1, 3] == 1.0 and (np.diff(act[:, 3]) != 0).sum() == 1
     assert eef_z[-1] - eef_z.min() > 0.08                                          # it lifted the pan
     assert demo["yaw"][1] == pytest.approx(yaw) and np.isnan(demo["grasp_point"][1]).all()
-    # the mixed file exports and reads back with its sources
-    r = run_script("01_collect_demos.py", "--objects", "Pan", "--out", demos, "--export-hdf5", tmp_path / "pan.hdf5")
+    assert demo["images"][s:t].std() > 10
+
+
+def test_mixed_sources_export_and_train(teleop_pan):
+    """The scripted + teleop file exports with its sources, and stages 02 -> 03 -> 04 run on the .hdf5."""
+    demos, tmp = teleop_pan["demos"], teleop_pan["tmp"]
+    h5 = tmp / "pan.hdf5"
+    r = run_script("01_collect_demos.py", "--objects", "Pan", "--out", demos, "--export-hdf5", h5)
     assert "2 demos (1 scripted, 1 teleop)" in r.stdout
-    back = C.load_hdf5(tmp_path / "pan.hdf5")
-    assert list(back["source"]) == ["scripted", "teleop"] and np.array_equal(back["images"], demo["images"])
+    demo, back = C.load_npz(demos / f"{C.folder_name('Pan')}.npz", "01"), C.load_hdf5(h5)
+    assert list(back["source"]) == ["scripted", "teleop"]
+    for k in demo:
+        np.testing.assert_array_equal(back[k], demo[k])
+    feats = tmp / "features"
+    run_script("02_extract_features.py", "--preset", "tiny", "--demos", h5, "--out", feats, "--threads", 1)
+    run_script("03_cluster_references.py", "--preset", "tiny", "--objects", "Pan", "--features", feats, "--demos", h5,
+               "--out", feats / "references.npz")
+    r = run_script("04_train_bc.py", "--preset", "tiny", "--demos", h5, "--features", feats, "--references",
+                   feats / "references.npz", "--runs", tmp / "runs", "--name", "mixed", "--eval-rollouts", 0)
+    T = int(demo["episode_starts"][-1])
+    assert f"{T} frames (2 episodes) of Pan" in r.stdout, r.stdout
+    log = [json.loads(line) for line in (tmp / "runs" / "mixed" / "train_log.jsonl").read_text().splitlines()]
+    assert len(log) == 20 and log[-1]["loss"] < log[0]["loss"]
+    assert (tmp / "runs" / "mixed" / "policy.pt").exists()
 
 
 def test_teleop_without_display_is_one_line(tmp_path):
