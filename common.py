@@ -208,7 +208,7 @@ def save_hdf5(path: Path, demo: dict, seed: int = 0) -> None:
 
     starts, images = demo["episode_starts"], demo["images"]
     E, S = len(starts) - 1, int(images.shape[1])
-    per_episode = [k for k in _episode_fields(demo)]
+    per_episode = _episode_fields(demo)
     sources = demo_sources(demo)
     names = [f"demo_{e}" for e in range(E)]
     n_valid = max(1, int(VALID_FRACTION * E)) if E >= 2 else 0
@@ -405,11 +405,10 @@ def export_hdf5(out_dir: Path, folders: list[str], target: str) -> list[Path]:
 
 
 def _fill(like: np.ndarray, n: int) -> np.ndarray:
-    """n placeholder rows for a per-episode field an episode does not have (NaN, or "" for text)."""
+    """n placeholder rows for a per-episode field an episode does not have (NaN; "" for text, -1 for ints)."""
     like = np.asarray(like)
-    if like.dtype.kind == "U":
-        return np.full((n, *like.shape[1:]), "", dtype=like.dtype)
-    return np.full((n, *like.shape[1:]), np.nan)
+    fill = {"U": "", "b": False, "i": -1, "u": 0}.get(like.dtype.kind, np.nan)
+    return np.full((n, *like.shape[1:]), fill, dtype=like.dtype if like.dtype.kind in "Ubiu" else float)
 
 
 def merge_demos(old: dict | None, new: dict) -> dict:
@@ -470,6 +469,7 @@ def device_action(device) -> np.ndarray | None:
     state = device.get_controller_state()
     if state["reset"]:
         return None
+    # the device class's own gains (keyboard x75, spacemouse x125); rotation is unused (OSC_POSITION)
     dpos, _ = device._postprocess_device_outputs(np.asarray(state["dpos"], dtype=float), np.zeros(3))
     return np.concatenate([np.clip(dpos, -1, 1), [1.0 if state["grasp"] else -1.0]]).astype(np.float32)
 
@@ -488,6 +488,7 @@ class LiveView:
         for k in plt.rcParams:                    # the keys drive the robot, not matplotlib (q, s, o, p, ...)
             if k.startswith("keymap."):
                 plt.rcParams[k] = []
+        plt.rcParams["toolbar"] = "None"
         self.plt, self.closed = plt, False
         self.fig, self.ax = plt.subplots(figsize=(5, 5.3))
         self.ax.axis("off")
@@ -529,14 +530,13 @@ def record_teleop(kind: str, names: list[str], out_dir: Path, n_demos: int, imag
     env = make_env(name, image_size=image_size, render=True, seed=seed)
     device = open_device(kind, env, sensitivity)
     view = LiveView()
-    kept, attempt = 0, 0
+    kept, attempt, E0 = 0, 0, 0 if old is None else len(old["episode_starts"]) - 1
     period = 1.0 / CONTROL_HZ
     print(f"teleop {kind}: {n_demos} demo(s) of {display_name(folder)} -> {path}; an attempt ends on a lift "
           f"(kept), on the reset key or after {max_steps} steps (discarded); close the window to stop", flush=True)
     try:
         while kept < n_demos and not view.closed:
-            E_before = 0 if old is None else len(old["episode_starts"]) - 1
-            yaw, xy = teleop_placement(seed, E_before + attempt)
+            yaw, xy = teleop_placement(seed, E0 + attempt)             # a new placement per attempt
             attempt += 1
             env.set_next_placement(yaw, xy)
             obs = env.reset()

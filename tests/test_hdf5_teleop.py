@@ -1,6 +1,7 @@
 """Demonstration files (common.py "Demonstration files"): our npz <-> robomimic's HDF5 layout,
 stages 02/04 on an .hdf5, the one-line errors of bad files, and keyboard teleoperation recorded
 under a real X server (Xvfb) with real key events (xdotool) through robosuite's Keyboard device."""
+import contextlib
 import json
 import os
 import re
@@ -193,70 +194,91 @@ def _pan_grasp(episode: int):
     raise AssertionError("no seed gives an open-gripper pan grasp")
 
 
+def need_x():
+    if not (shutil.which("Xvfb") and shutil.which("xdotool")):
+        pytest.skip("needs Xvfb and xdotool (apt-get install xvfb xdotool)")
+
+
+@contextlib.contextmanager
+def xvfb():
+    """A real X server on a free display; yields its name (":N")."""
+    need_x()
+    server = subprocess.Popen(["Xvfb", "-displayfd", "1", "-screen", "0", "800x600x24", "-nolisten", "tcp"],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        yield ":" + server.stdout.readline().strip()
+    finally:
+        server.kill()
+        server.wait()
+
+
 def _xdo(display, *args) -> str:
     return subprocess.run(["xdotool", *args], env={**os.environ, "DISPLAY": display}, capture_output=True,
                           text=True, timeout=10).stdout.strip()
+
+
+def drive_pan(display: str, teleop, target: np.ndarray):
+    """The 'person': reads the window title each control step and presses one key toward the goal:
+    above the handle, down to it, close (space), lift. Returns the output, keys sent and yaws seen."""
+    deadline, window = time.time() + 300, ""
+    while not window and time.time() < deadline and teleop.poll() is None:
+        window = _xdo(display, "search", "--name", C.TELEOP_TITLE).split("\n")[0]
+        time.sleep(0.5)
+    assert window, "no teleop window appeared"
+    phase, last_step, closed_at, presses, yaws, tol = "hover", -1, None, {}, set(), 0.003
+    while teleop.poll() is None and time.time() < deadline:
+        m = TITLE.search(_xdo(display, "getwindowname", window))
+        if not m or int(m[1]) == last_step:
+            time.sleep(0.01)
+            continue
+        step, eef = int(m[1]), np.array([float(m[3]), float(m[4]), float(m[5])])
+        last_step = step
+        yaws.add(int(m[2]))
+        if phase == "hover":
+            err = target + [0, 0, 0.10] - eef
+            err[2] *= abs(err[2]) > 0.03
+            phase = "descend" if np.all(np.abs(err[:2]) < tol) else phase
+        if phase == "descend":
+            err = target - eef
+            if np.all(np.abs(err) < tol):
+                phase, closed_at = "close", step
+                _xdo(display, "key", "space")
+        if phase == "close":
+            err = np.zeros(3)
+            phase = "lift" if step - closed_at > 15 else phase
+        if phase == "lift":
+            err = np.array([0.0, 0.0, 1.0])
+        i = int(np.argmax(np.abs(err)))
+        if abs(err[i]) > (tol if phase != "lift" else 0):
+            key = KEYS[(i, int(np.sign(err[i])))]
+            _xdo(display, "key", key)
+            presses[key] = presses.get(key, 0) + 1
+    if teleop.poll() is None:                           # out of time: stop it, keep its output for the message
+        teleop.kill()
+    out, _ = teleop.communicate(timeout=60)
+    return out, presses, yaws
 
 
 @pytest.fixture(scope="module")
 def teleop_pan(tmp_path_factory):
     """One scripted pan demo (01 --objects Pan --demos 1), then one pan episode driven by keys:
     01 --teleop keyboard under Xvfb, the keys sent by xdotool from what the window title shows."""
-    if not (shutil.which("Xvfb") and shutil.which("xdotool")):
-        pytest.skip("needs Xvfb and xdotool (apt-get install xvfb xdotool)")
+    need_x()
     tmp = tmp_path_factory.mktemp("teleop")
     demos = tmp / "demos"
     run_script("01_collect_demos.py", "--preset", "tiny", "--objects", "Pan", "--demos", 1, "--out", demos)
     seed, yaw, target = _pan_grasp(episode=1)          # episode 0 of the file is the scripted one
-    xvfb = subprocess.Popen(["Xvfb", "-displayfd", "1", "-screen", "0", "800x600x24", "-nolisten", "tcp"],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    teleop = None
-    try:
-        display = ":" + xvfb.stdout.readline().strip()
+    with xvfb() as display:
         teleop = subprocess.Popen([sys.executable, str(ROOT / "01_collect_demos.py"), "--teleop", "keyboard",
                                    "--objects", "Pan", "--demos", "1", "--out", str(demos), "--seed", str(seed),
                                    "--teleop-sensitivity", str(SENSITIVITY)], cwd=ROOT, text=True,
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "DISPLAY": display})
-        deadline, window = time.time() + 300, ""
-        while not window and time.time() < deadline and teleop.poll() is None:
-            window = _xdo(display, "search", "--name", C.TELEOP_TITLE).split("\n")[0]
-            time.sleep(0.5)
-        assert window, "no teleop window appeared"
-        # the 'person': above the handle, down to it, close (space), lift; one key per control step
-        phase, last_step, closed_at, presses, yaws, tol = "hover", -1, None, {}, set(), 0.003
-        while teleop.poll() is None and time.time() < deadline:
-            m = TITLE.search(_xdo(display, "getwindowname", window))
-            if not m or int(m[1]) == last_step:
-                time.sleep(0.01)
-                continue
-            step, eef = int(m[1]), np.array([float(m[3]), float(m[4]), float(m[5])])
-            last_step = step
-            yaws.add(int(m[2]))
-            if phase == "hover":
-                err = target + [0, 0, 0.10] - eef
-                err[2] *= abs(err[2]) > 0.03
-                phase = "descend" if np.all(np.abs(err[:2]) < tol) else phase
-            if phase == "descend":
-                err = target - eef
-                if np.all(np.abs(err) < tol):
-                    phase, closed_at = "close", step
-                    _xdo(display, "key", "space")
-            if phase == "close":
-                err = np.zeros(3)
-                phase = "lift" if step - closed_at > 15 else phase
-            if phase == "lift":
-                err = np.array([0.0, 0.0, 1.0])
-            i = int(np.argmax(np.abs(err)))
-            if abs(err[i]) > (tol if phase != "lift" else 0):
-                key = KEYS[(i, int(np.sign(err[i])))]
-                _xdo(display, "key", key)
-                presses[key] = presses.get(key, 0) + 1
-        out, _ = teleop.communicate(timeout=60)
-    finally:
-        for p in (teleop, xvfb):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
+        try:
+            out, presses, yaws = drive_pan(display, teleop, target)
+        finally:
+            if teleop.poll() is None:                   # out of time or a failed assertion: stop it
+                teleop.kill()
+                teleop.wait()
     assert teleop.returncode == 0, out[-3000:]
     return dict(demos=demos, out=out, presses=presses, yaw=yaw, yaws=yaws, tmp=tmp)
 
@@ -314,3 +336,13 @@ def test_teleop_without_display_is_one_line(tmp_path):
     assert "DISPLAY is unset" in one_line_error(r)
     r = run_script("01_collect_demos.py", "--teleop", "keyboard", "--out", tmp_path, ok=False)
     assert "one object at a time" in one_line_error(r)
+
+
+def test_spacemouse_without_device_is_one_line(tmp_path):
+    with xvfb() as display:
+        r = subprocess.run([sys.executable, str(ROOT / "01_collect_demos.py"), "--teleop", "spacemouse", "--objects",
+                            "Pan", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                           env={**os.environ, "DISPLAY": display}, timeout=300)
+    line = one_line_error(r)
+    assert line.startswith("error: --teleop spacemouse: ") and ("hid" in line or "SpaceMouse" in line), line
+    assert not list(tmp_path.iterdir())                 # nothing written
