@@ -208,8 +208,7 @@ def save_hdf5(path: Path, demo: dict, seed: int = 0) -> None:
 
     starts, images = demo["episode_starts"], demo["images"]
     E, S = len(starts) - 1, int(images.shape[1])
-    per_episode = _episode_fields(demo)
-    sources = demo_sources(demo)
+    per_episode = {**{k: demo[k] for k in _episode_fields(demo)}, "source": demo_sources(demo)}
     names = [f"demo_{e}" for e in range(E)]
     n_valid = max(1, int(VALID_FRACTION * E)) if E >= 2 else 0
     valid = set(np.random.default_rng(seed).permutation(E)[:n_valid].tolist())
@@ -222,7 +221,7 @@ def save_hdf5(path: Path, demo: dict, seed: int = 0) -> None:
             data.attrs["total"] = int(starts[-1])
             for k, v in demo.items():                      # file-level fields: seed, camera, object, ...
                 if k not in FRAME_FIELDS and k != "episode_starts" and k not in per_episode:
-                    data.attrs[f"dvk_{k}"] = str(v) if np.asarray(v).dtype.kind == "U" else v
+                    data.attrs[f"dvk_{k}"] = _as_attr(v)
             for e, name in enumerate(names):
                 ep = slice(starts[e], starts[e + 1])
                 T = int(starts[e + 1] - starts[e])
@@ -242,14 +241,16 @@ def save_hdf5(path: Path, demo: dict, seed: int = 0) -> None:
                 done[-1] = 1                                  # every kept episode ends in a lift
                 g.create_dataset("rewards", data=done.astype(np.float64))
                 g.create_dataset("dones", data=done)
-                g.attrs["dvk_source"] = str(sources[e])
-                for k in per_episode:
-                    if k != "source":
-                        v = demo[k][e]
-                        g.attrs[f"dvk_{k}"] = str(v) if np.asarray(v).dtype.kind == "U" else v
+                for k, v in per_episode.items():              # source, yaw, xy, grasp_point, ...
+                    g.attrs[f"dvk_{k}"] = _as_attr(v[e])
             f.create_dataset("mask/train", data=np.array([n for e, n in enumerate(names) if e not in valid], dtype="S"))
             f.create_dataset("mask/valid", data=np.array([n for e, n in enumerate(names) if e in valid], dtype="S"))
     write_atomic(path, write)
+
+
+def _as_attr(v):
+    """An npz value as an HDF5 attribute (h5py stores text as str, not as numpy's fixed-width unicode)."""
+    return str(v) if np.asarray(v).dtype.kind == "U" else v
 
 
 def _attr_value(v):
