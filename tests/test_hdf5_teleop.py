@@ -346,3 +346,23 @@ def test_spacemouse_without_device_is_one_line(tmp_path):
     line = one_line_error(r)
     assert line.startswith("error: --teleop spacemouse: ") and ("hid" in line or "SpaceMouse" in line), line
     assert not list(tmp_path.iterdir())                 # nothing written
+
+
+def test_merge_keeps_both_files_and_refuses_another_object(exported):
+    """merge_demos (what a teleop episode goes through): episodes and per-episode fields follow
+    each other; another object or camera size is refused in one line."""
+    a = C.load_npz(exported / f"{TINY[0]}.npz", "01")
+    b = C.load_hdf5(exported / f"{TINY[0]}.hdf5")          # has 'source'; a does not
+    m = C.merge_demos(a, b)
+    Ea, T = len(a["episode_starts"]) - 1, len(a["actions"])
+    assert len(m["episode_starts"]) - 1 == 2 * Ea and m["episode_starts"][-1] == 2 * T
+    np.testing.assert_array_equal(m["images"][T:], a["images"])
+    np.testing.assert_array_equal(m["grasp_point"], np.concatenate([a["grasp_point"]] * 2))
+    assert list(m["source"]) == ["scripted"] * (2 * Ea)
+    with pytest.raises(C.DVKError, match="cannot add Craftsman"):
+        C.merge_demos(a, C.load_npz(exported / f"{TINY[1]}.npz", "01"))
+
+
+def test_export_path_needs_one_object(exported, tmp_path):
+    r = run_script("01_collect_demos.py", "--preset", "tiny", "--out", exported, "--export-hdf5", tmp_path / "x.hdf5", ok=False)
+    assert "names one file but there are 2 objects" in one_line_error(r)
