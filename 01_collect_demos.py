@@ -4,7 +4,7 @@ The paper collects 60 spacemouse demonstrations per training object. Here a priv
 expert (common.ScriptedExpert) grasps each object by its handle: the object's yaw is drawn
 uniformly over 360 deg, the expert plans a handle grasp for that yaw from the object's geometry,
 and only successful episodes are kept (so demos concentrate on the yaws a fixed-yaw gripper can
-grasp; DESIGN.md). Each episode records the camera image, the proprioception and the action.
+grasp, see the README's Stage 01). Each episode records the camera image, the proprioception and the action.
 
     python 01_collect_demos.py --preset tiny                  # CI smoke run: 2 objects x 2 demos
     python 01_collect_demos.py --preset paper                 # 6 training objects x 60 demos
@@ -147,7 +147,7 @@ def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int) -> 
 def main():
     args = parse_args()
     preset = C.PRESETS[args.preset]
-    names = args.objects or preset["objects"]
+    names = [C.canonical_name(n) for n in args.objects or preset["objects"]]
     folders = [C.resolve_object(n).name for n in names]         # unknown names fail here, before any work
     if args.ceiling:
         C.ensure_writable_dir(args.results)

@@ -17,8 +17,8 @@ Reads demos/<folder>.npz (stage 01). Writes features/<folder>.npz:
                                             Table III ablations feed these to the policy instead)
     backbone, grid (N), image_size (the ViT's input side), demo_image_size, frames (T of the demo),
     episode_starts (copied from the demo), object, dtype
-bf16 is the default on CPU: its keys agree with fp32 at cosine >= 0.9999 and it runs ~2-3x faster
-(README, "Stage 02"). The run ends with the measured frames/s.
+bf16 is the default on CPU: its keys agree with fp32 at cosine >= 0.9998 (measured minimum; the
+tests require > 0.999) and it runs 2.5-2.8x faster (README, "Stage 02"). The run ends with the measured frames/s.
 """
 from __future__ import annotations
 
@@ -52,19 +52,10 @@ def parse_args():
     return p.parse_args()
 
 
-def load_demo_images(path: Path, name: str) -> tuple[np.ndarray, dict]:
+def load_demo_images(path: Path, name: str, preset: str) -> tuple[np.ndarray, dict]:
     """The demo's frames (T x H x W x 3 uint8) and the fields the features file copies."""
-    demo = C.load_npz(path, f'python 01_collect_demos.py --objects "{name}" --out {path.parent}')
-    images = demo.get("images")
-    if images is None or images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8 or len(images) == 0:
-        got = "no 'images'" if images is None else f"{images.dtype} {images.shape}"
-        raise C.DVKError(f"{path}: expected 'images' uint8 T x H x W x 3 with T > 0, got {got}; "
-                         f"recollect it with 01_collect_demos.py --force")
-    T = len(images)
-    starts = demo.get("episode_starts", np.array([0, T]))
-    if starts[0] != 0 or starts[-1] != T:
-        raise C.DVKError(f"{path}: episode_starts {starts[0]}..{starts[-1]} do not span its {T} frames; "
-                         f"recollect it with 01_collect_demos.py --force")
+    demo = C.load_demo(path, C.command("01_collect_demos.py", preset, [name], out=path.parent))
+    images, starts = demo["images"], demo["episode_starts"]
     return images, dict(episode_starts=starts.astype(np.int64), demo_image_size=np.int64(images.shape[1]))
 
 
@@ -92,7 +83,7 @@ def is_finished(path: Path, backbone: str, image_size: int, frames: int) -> bool
 def extract(model, info, images, image_size, batch_size, dtype, name, path):
     """keys T x N x N x 384, saliency T x N x N, cls and gem T x 384 (f16) of every frame; fails on NaN/inf."""
     keys, saliency, cls, gem = C.extract_features(model, images, image_size, batch_size=batch_size, dtype=dtype,
-                                                  progress=True, pooled=True)
+                                                  show_progress=True, pooled=True)
     if not all(np.isfinite(a).all() for a in (keys, saliency, cls, gem)):
         raise C.DVKError(f"{info['backbone']} ({info['source']}) gave NaN/inf features for {name!r}; "
                          f"nothing was written to {path}; check --weights or try --dtype fp32")
@@ -102,8 +93,8 @@ def extract(model, info, images, image_size, batch_size, dtype, name, path):
 def main():
     # 1. settings: objects, ViT input size, dtype
     args = parse_args()
-    names = args.objects or C.PRESETS[args.preset]["objects"]
-    folders = [C.folder_name(n) for n in names]
+    names = [C.canonical_name(n) for n in args.objects or C.PRESETS[args.preset]["objects"]]
+    folders = [C.known_folder(n) for n in names]
     image_size = args.image_size or C.PRESETS[args.preset]["vit_image_size"]
     dtype = DTYPES[args.dtype]
     if args.threads:
@@ -111,10 +102,8 @@ def main():
     if args.batch_size < 1:
         raise C.DVKError(f"--batch-size must be >= 1, got {args.batch_size}")
     demo_paths = [args.demos / f"{f}.npz" for f in folders]
-    for name, path in zip(names, demo_paths):   # fail on a missing demo before loading the ViT
-        if not path.exists():
-            raise C.DVKError(f'{path} not found; run `python 01_collect_demos.py --objects "{name}" '
-                             f'--out {args.demos}` first')
+    for name, path in zip(names, demo_paths):   # fail on a missing or broken demo before loading the ViT
+        load_demo_images(path, name, args.preset)
     out = C.ensure_writable_dir(args.out)
 
     # 2. the frozen ViT (paper Sec. III), loaded once in the compute dtype
@@ -128,7 +117,7 @@ def main():
     done, frames_total, seconds_total, cpu_total = [], 0, 0.0, 0.0
     for name, folder, demo_path in zip(names, folders, demo_paths):
         path = out / f"{folder}.npz"
-        images, copied = load_demo_images(demo_path, name)
+        images, copied = load_demo_images(demo_path, name, args.preset)
         if not args.force and is_finished(path, args.backbone, image_size, len(images)):
             print(f"{path} exists, skipping {name!r} (pass --force to recompute)")
             continue

@@ -63,21 +63,21 @@ def parse_args():
     return p.parse_args()
 
 
-def load_features(name: str, folder: str, features_dir: Path) -> dict:
-    """One object's stage-02 file, checked: shapes, finite values."""
+def load_features(name: str, folder: str, features_dir: Path, preset: str) -> dict:
+    """One object's stage-02 file, checked: shapes, dtypes, finite values."""
     path = features_dir / f"{folder}.npz"
-    f = C.load_npz(path, f'python 02_extract_features.py --objects "{name}" --out {features_dir}')
-    missing = [k for k in ("keys", "saliency", "frames", "episode_starts", *FEATURE_FIELDS) if k not in f]
-    if missing:
-        raise C.DVKError(f"{path} lacks {', '.join(missing)}; re-run 02_extract_features.py --force")
+    rerun = C.command("02_extract_features.py", preset, [name], out=features_dir)
+    f = C.load_npz(path, rerun, require=("keys", "saliency", "frames", "episode_starts", *FEATURE_FIELDS))
     keys, sal, N = f["keys"], f["saliency"], int(f["grid"])
-    T = len(keys)
-    if keys.shape[1:3] != (N, N) or keys.ndim != 4 or sal.shape != (T, N, N) or T != int(f["frames"]) or T == 0:
+    T = len(keys) if keys.ndim else 0
+    if keys.ndim != 4 or keys.shape[1:3] != (N, N) or sal.shape != (T, N, N) or T != int(f["frames"]) or T == 0:
         raise C.DVKError(f"{path}: keys {keys.shape} / saliency {sal.shape} are not T x {N} x {N} x D / "
-                         f"T x {N} x {N} with T = {int(f['frames'])}; re-run 02_extract_features.py --force")
+                         f"T x {N} x {N} with T = {int(f['frames'])}; re-extract it: {rerun} --force")
+    if keys.dtype.kind != "f" or sal.dtype.kind != "f":
+        raise C.DVKError(f"{path}: keys {keys.dtype} / saliency {sal.dtype} should be floats; "
+                         f"re-extract it: {rerun} --force")
     if not (np.isfinite(keys).all() and np.isfinite(sal).all()):
-        raise C.DVKError(f"{path} contains NaN/inf features; re-extract it: python 02_extract_features.py "
-                         f'--objects "{name}" --force --dtype fp32')
+        raise C.DVKError(f"{path} contains NaN/inf features; re-extract it: {rerun} --force --dtype fp32")
     f["path"] = path
     return f
 
@@ -107,7 +107,7 @@ def cluster(x: torch.Tensor, M: int, iters: int, seed: int, J: int, N: int):
         raise C.DVKError(f"--M {M} clusters but the bag holds only {len(x)} vectors ({J} frames x {N} x {N} "
                          f"patches); lower --M or --every")
     t0 = time.perf_counter()
-    res = C.kmeans(x, M, iters=iters, seed=seed)
+    res = C.kmeans(x, M, iters=iters, seed=seed, bar=True)
     seconds = time.perf_counter() - t0
     sizes = torch.bincount(res.labels, minlength=M)                           # M
     empty = (sizes == 0).nonzero().flatten().tolist()
@@ -124,15 +124,18 @@ def figure_frames(f: dict, n: int) -> np.ndarray:
     return np.linspace(s[0], s[1] - 1, n).round().astype(int)
 
 
-def demo_images(name: str, folder: str, demos_dir: Path, f: dict) -> np.ndarray:
-    demo = C.load_npz(demos_dir / f"{folder}.npz", f'python 01_collect_demos.py --objects "{name}"')
+def demo_images(name: str, folder: str, demos_dir: Path, f: dict, preset: str) -> np.ndarray:
+    """The object's demo frames (T x S x S x 3) that its features were made from (checked)."""
+    path = demos_dir / f"{folder}.npz"
+    demo = C.load_demo(path, C.command("01_collect_demos.py", preset, [name], out=demos_dir))
     if len(demo["images"]) != int(f["frames"]):
-        raise C.DVKError(f"{f['path']} was made from {int(f['frames'])} frames but {demos_dir / folder}.npz has "
-                         f"{len(demo['images'])}; re-run 02_extract_features.py --objects \"{name}\" --force")
+        raise C.DVKError(f"{f['path']} was made from {int(f['frames'])} frames but {path} has "
+                         f"{len(demo['images'])}; re-extract it: "
+                         f"{C.command('02_extract_features.py', preset, [name], out=f['path'].parent, force=True)}")
     return demo["images"]                                                     # T x S x S x 3
 
 
-def draw_keypoints(names, folders, feats, refs, demos_dir, n_frames, path):
+def draw_keypoints(names, folders, feats, refs, images_of, n_frames, path):
     """Paper Fig. 3: coloured dots at each reference's keypoint (one colour per f_k) on demo frames."""
     import matplotlib.pyplot as plt
 
@@ -140,7 +143,7 @@ def draw_keypoints(names, folders, feats, refs, demos_dir, n_frames, path):
     colours = plt.cm.hsv(np.linspace(0, 1, m, endpoint=False))               # m x 4
     fig, axes = plt.subplots(len(names), n_frames, figsize=(2.6 * n_frames, 2.7 * len(names)), squeeze=False)
     for r, (name, folder, f) in enumerate(zip(names, folders, feats)):
-        images, idx = demo_images(name, folder, demos_dir, f), figure_frames(f, n_frames)
+        images, idx = images_of[folder], figure_frames(f, n_frames)
         kp = C.keypoints_from_keys(f["keys"][idx], refs).numpy()              # n x m x 2 in [-1, 1]
         for c, (t, xy) in enumerate(zip(idx, kp)):
             S = images.shape[1]
@@ -174,7 +177,7 @@ def most_salient_reference(feats, refs) -> int:
     return int(score.argmax())
 
 
-def draw_similarity(names, folders, feats, ref, ref_rank, demos_dir, path):
+def draw_similarity(names, folders, feats, ref, ref_rank, images_of, path):
     """Paper Fig. 1: cosine similarity of one reference feature to every patch of each object's frame."""
     import matplotlib.pyplot as plt
 
@@ -185,7 +188,7 @@ def draw_similarity(names, folders, feats, ref, ref_rank, demos_dir, path):
             for f, t in zip(feats, frames)]                                   # each N x N cosine
     lo, hi = min(s.min() for s in sims), max(s.max() for s in sims)          # one colour scale for all
     for ax, name, folder, f, t, sim in zip(axes[0], names, folders, feats, frames, sims):
-        images = demo_images(name, folder, demos_dir, f)
+        images = images_of[folder]
         S, N = images.shape[1], sim.shape[0]
         ax.imshow(images[t], extent=(0, S, S, 0))
         im = ax.imshow(sim, extent=(0, S, S, 0), cmap="jet", alpha=0.5, vmin=lo, vmax=hi, interpolation="bicubic")
@@ -205,17 +208,26 @@ def main():
     intra = args.benchmark == "intra"
     fold = C.intra_fold(args.fold) if intra else None
     names = args.objects or (fold["train"] if intra else C.PRESETS[args.preset]["objects"])
+    names = [C.canonical_name(n) for n in names]
     args.out = args.out or C.default_references(args.benchmark, args.fold)
-    folders = [C.folder_name(n) for n in names]
+    folders = [C.known_folder(n) for n in names]
     every = args.every or C.PRESETS[args.preset]["cluster_every"]
     if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
         raise C.DVKError(f"need --every >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
                          f"M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
-    figures = C.ensure_writable_dir(args.figures or args.out.parent / ("figures" + (f"_intra{args.fold}" if intra else "")))
 
-    # 2. the training objects' features, all from one extraction
-    feats = [load_features(n, f, args.features) for n, f in zip(names, folders)]
+    # 2. the training objects' features, all from one extraction, and the figures' demo frames
+    #    (all checked here, before any work: a bad input is one line and nothing is written)
+    feats = [load_features(n, f, args.features, args.preset) for n, f in zip(names, folders)]
     backbone, N, image_size = check_same_extraction(feats)
+    h_names = [C.canonical_name(n) for n in args.heatmap_objects or names]
+    h_folders = [C.known_folder(n) for n in h_names]
+    h_feats = [load_features(n, f, args.features, args.preset) for n, f in zip(h_names, h_folders)]
+    check_same_extraction(feats + h_feats)
+    images_of = {f_: demo_images(n, f_, args.demos, ft, args.preset)
+                 for n, f_, ft in zip(names + h_names, folders + h_folders, feats + h_feats)}
+    C.ensure_writable_dir(args.out.parent)
+    figures = C.ensure_writable_dir(args.figures or args.out.parent / ("figures" + (f"_intra{args.fold}" if intra else "")))
 
     # 3. K-Means on the bag of features (paper Sec. IV, steps 1-3)
     x, sal = bag_of_features(feats, every)                    # (J*N*N) x 384 f16, J x N*N
@@ -240,13 +252,9 @@ def main():
     print(f"wrote {args.out}")
 
     # 6. figures: keypoints on demo frames (Fig. 3), one reference's similarity across objects (Fig. 1)
-    draw_keypoints(names, folders, feats, refs, args.demos, args.figure_frames, figures / "keypoints.png")
-    h_names = args.heatmap_objects or names
-    h_folders = [C.folder_name(n) for n in h_names]
-    h_feats = [load_features(n, f, args.features) for n, f in zip(h_names, h_folders)]
-    check_same_extraction(feats + h_feats)
+    draw_keypoints(names, folders, feats, refs, images_of, args.figure_frames, figures / "keypoints.png")
     k = most_salient_reference(h_feats, refs) if args.heatmap_ref is None else args.heatmap_ref
-    draw_similarity(h_names, h_folders, h_feats, refs[k], k, args.demos, figures / "similarity.png")
+    draw_similarity(h_names, h_folders, h_feats, refs[k], k, images_of, figures / "similarity.png")
     print(f"wrote {figures / 'keypoints.png'} and {figures / 'similarity.png'}")
 
 

@@ -100,17 +100,22 @@ def parse_args():
 def training_objects(args) -> list[str]:
     fold = C.intra_fold(args.fold) if args.benchmark == "intra" else None
     if args.objects:
-        return args.objects
+        for n in args.objects:
+            C.known_folder(n)                                # an unknown name: one line, close matches
+        return [C.canonical_name(n) for n in args.objects]
     if fold:
         return fold["train"]
     return C.PRESETS["tiny"]["objects"] if args.preset == "tiny" else C.INTER_TRAIN
 
 
-def load_references(path: Path) -> dict:
-    refs = C.load_npz(path, "python 03_cluster_references.py")
-    for k in ("reference_features", "backbone", "image_size", "grid"):
-        if k not in refs:
-            raise C.DVKError(f"{path} lacks '{k}'; rerun 03_cluster_references.py")
+def load_references(path: Path, args) -> dict:
+    fold = args.fold if args.benchmark == "intra" else None
+    rerun = C.command("03_cluster_references.py", args.preset, benchmark=args.benchmark, fold=fold, out=path)
+    refs = C.load_npz(path, rerun, require=("reference_features", "backbone", "image_size", "grid"))
+    r = refs["reference_features"]
+    if r.ndim != 2 or r.shape[1] != 384 or r.dtype.kind != "f" or not np.isfinite(r).all() or not len(r):
+        raise C.DVKError(f"{path}: 'reference_features' should be finite floats m x 384, got {r.dtype} {r.shape}; "
+                         f"rerun `{rerun}`")
     return refs
 
 
@@ -120,7 +125,9 @@ def visual_state(name, folder, demo, args, refs, resize):
     image encoder (T x 84 x 84 x 3 uint8)."""
     if resize:
         return C.resize_images(demo["images"], resize)                           # T x S x S x 3
-    feat = C.load_npz(args.features / f"{folder}.npz", f'python 02_extract_features.py --objects "{name}"')
+    feat = C.load_npz(args.features / f"{folder}.npz", C.command("02_extract_features.py", args.preset, [name],
+                                                                  out=args.features),
+                      require=("keys", "backbone", "image_size", "grid"))
     made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
     want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
     if made != want:
@@ -139,7 +146,8 @@ def build_dataset(names, args, refs, resize):
     obs, proprio, actions, starts, cam = [], [], [], [0], set()
     for name in names:
         folder = C.folder_name(name)
-        demo = C.load_npz(args.demos / f"{folder}.npz", f'python 01_collect_demos.py --objects "{name}"')
+        demo = C.load_demo(args.demos / f"{folder}.npz", C.command("01_collect_demos.py", args.preset, [name],
+                                                                    out=args.demos))
         obs.append(visual_state(name, folder, demo, args, refs, resize))
         proprio.append(torch.as_tensor(demo["proprio"], dtype=torch.float32))   # T x 9
         actions.append(torch.as_tensor(demo["actions"], dtype=torch.float32))   # T x 4
@@ -188,7 +196,7 @@ def main():
     names = training_objects(args)
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold)
-    refs = load_references(args.references)
+    refs = load_references(args.references, args)
     clustered_on = list(refs["objects"]) if "objects" in refs else []
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
     if held_out:                    # the test mug's own frames chose the references: a leak
@@ -197,7 +205,6 @@ def main():
     M, m = (int(refs["M"]), int(refs["m"])) if "M" in refs else (C.M_CANDIDATES, len(refs["reference_features"]))
     method = C.method_id(args.encoder, args.head, M, m)
     name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"
-    run_dir = C.ensure_writable_dir(args.runs / name)
     C.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
 
@@ -207,6 +214,7 @@ def main():
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
     X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
+    run_dir = C.ensure_writable_dir(args.runs / name)          # after the inputs are checked: no empty run folder
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)

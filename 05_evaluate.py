@@ -104,11 +104,13 @@ def load_seed_policies(args, group, seeds):
     for s in seeds:
         path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
         bench = f"--benchmark intra --fold {group['fold']}" if "fold" in group else "--benchmark inter"
-        enc, head, _, _ = C.parse_method(group["run"].split("_", 1)[1])
+        enc, head, M, m = C.parse_method(group["run"].split("_", 1)[1])
+        refs_flag = f" --references features/references_M{M}m{m}.npz (made by 03 --M {M} --m {m})" if M else ""
         model, meta = C.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} "
-                                          f"--head {head} --seed {s}")
+                                          f"--head {head} --seed {s} --runs {args.runs}{refs_flag}")
         if args.references is not None and meta["encoder"] in C.VIT_STATES:
-            refs = C.load_npz(args.references, "python 03_cluster_references.py")
+            refs = C.load_npz(args.references, C.command("03_cluster_references.py", args.preset, out=args.references),
+                              require=("reference_features", "backbone"))
             if (str(refs["backbone"]), C.references_digest(refs["reference_features"])) != (
                     meta["backbone"], meta["references_digest"]):
                 raise C.DVKError(f"{path} was trained on another backbone / reference set ({meta['backbone']}, "
@@ -128,8 +130,10 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
     yaws, seeds, recorded, vit_s, t0, steps = C.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
     vit_cache, loop_s = {}, 0.0
     try:
-        with C.progress(desc=bar_desc, unit="step") as bar:
-            for s in (cfg["seeds"] if not args.expert else [0]):
+        budget = cfg["rollouts"] * cfg["horizon"]       # env steps per seed if no rollout ends early
+        run_seeds = cfg["seeds"] if not args.expert else [0]
+        with C.progress(desc=bar_desc, unit="step", total=budget * len(run_seeds)) as bar:
+            for i_seed, s in enumerate(run_seeds):
                 if args.expert:
                     policy = C.ExpertPolicy(envs)
                 else:
@@ -142,6 +146,7 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
                 seeds[str(s)] = [dict(yaw_deg=r.yaw_deg, success=r.success, steps=r.steps,
                                       **({"error": r.error} if r.error else {})) for r in rs]
                 steps += sum(r.steps for r in rs)
+                bar.update(budget * (i_seed + 1) - bar.n)   # finished rollouts' unused steps count as done
     finally:                                        # also on Ctrl-C: no env worker left behind
         for e in envs:
             e.close()
@@ -163,6 +168,8 @@ def ceiling_cell(folder: str, ceiling: dict) -> str:
     if folder in ceiling:
         c = ceiling[folder]
         return f"{100 * c['rate']:.1f} ({len(c['yaws_deg'])} yaws)"
+    if folder not in C.available_folders():
+        return "n/a (no asset)"
     return "not measured" if folder in C.GRASP_HANDLES else "n/a (no expert grasp)"
 
 
@@ -203,7 +210,7 @@ def write_table(path: Path, results: dict, ceiling: dict) -> None:
     n = {r: sum(e["role"] == r and "missing" not in e for e in results["objects"].values()) for r in ("train", "test")}
     for role, avg in role_averages(results).items():
         label = "Train Avg." if role == "train" else "Out-Of-Distribution Avg."
-        lines.append(f"| {label} | ({n[role]} objects) | {fmt(avg)} | |")
+        lines.append(f"| {label} | ({n[role]} object{'s' if n[role] != 1 else ''}) | {fmt(avg)} | |")
     missing = [e["name"] for e in results["objects"].values() if "missing" in e]
     lines += ["", f"Missing (not evaluated, not in the averages): {', '.join(missing) if missing else 'none'}.", ""]
     write_markdown(path, lines)
@@ -213,7 +220,7 @@ def load_methods(out: Path, bench: str) -> dict:
     """{method: results} of every method evaluated on `bench` in `out`, DVK-MLP first."""
     found = {}
     for p in sorted(out.glob(f"{bench}_*.json")):
-        r = json.loads(p.read_text())
+        r = C.load_json(p, f"python 05_evaluate.py --benchmark {bench} --results {out} --force")
         if r.get("benchmark") == bench and "method" in r:
             found[r["method"]] = r
     return dict(sorted(found.items(), key=lambda kv: (kv[0] != "dvk-mlp", kv[0])))
@@ -339,20 +346,25 @@ def write_box_plot(path: Path, runs: dict, roles=("train", "test")) -> None:
 
 
 def write_strip(stem: Path, rollout: C.Rollout, n: int = 8) -> None:
-    """Paper Fig. 3: frames of one rollout with the m keypoints as coloured circles (PNG strip + GIF)."""
+    """Paper Fig. 3: frames of one rollout with the m keypoints as filled coloured dots (PNG strip +
+    GIF); each panel is labelled with its step, the object's yaw and the rollout's outcome."""
     from matplotlib import colormaps
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
-    scale, frames = 3, []
-    colours = [tuple(int(255 * c) for c in colormaps["hsv"](k / max(len(rollout.keypoints[0]), 1))[:3])
-               for k in range(len(rollout.keypoints[0]))] if rollout.keypoints else []
-    for img, kp in zip(rollout.frames, rollout.keypoints or [None] * len(rollout.frames)):
+    font = ImageFont.load_default(size=13)
+    scale, frames, m = 3, [], len(rollout.keypoints[0]) if rollout.keypoints else 0
+    colours = [tuple(int(255 * c) for c in colormaps["hsv"](k / max(m, 1))[:3]) for k in range(m)]
+    outcome = f"lifted at step {rollout.steps}" if rollout.success else f"not lifted in {rollout.steps} steps"
+    for t, (img, kp) in enumerate(zip(rollout.frames, rollout.keypoints or [None] * len(rollout.frames))):
         im = Image.fromarray(img).resize((img.shape[1] * scale, img.shape[0] * scale), Image.NEAREST)
+        d, W, H = ImageDraw.Draw(im), im.size[0], im.size[1]
         if kp is not None:
-            d, W = ImageDraw.Draw(im), im.size[0]
             for (x, y), col in zip(kp, colours):                 # [-1, 1] -> pixels
-                u, v = (x + 1) / 2 * W, (y + 1) / 2 * im.size[1]
-                d.ellipse([u - 3, v - 3, u + 3, v + 3], outline=col, width=2)
+                u, v = (x + 1) / 2 * W, (y + 1) / 2 * H
+                d.ellipse([u - 5, v - 5, u + 5, v + 5], fill=col, outline=(0, 0, 0), width=1)
+        d.rectangle([0, 0, W, 34], fill=(0, 0, 0))
+        d.text((4, 1), f"step {t}   yaw {rollout.yaw_deg:.0f} deg", fill=(255, 255, 255), font=font)
+        d.text((4, 17), outcome, fill=(120, 255, 120) if rollout.success else (255, 150, 150), font=font)
         frames.append(im)
     idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).astype(int)
     strip = Image.new("RGB", (frames[0].size[0] * len(idx), frames[0].size[1]))
@@ -380,7 +392,8 @@ def evaluate_method(args, cfg, method, out, ceiling) -> Path:
             for name in names:
                 folder, why = locate(name)
                 plan.append((g["group"], role, name, folder, why, policies))
-    results = json.loads(json_path.read_text()) if json_path.exists() else {}
+    rerun = f"python 05_evaluate.py --preset {args.preset} --benchmark {args.benchmark} --results {out}"
+    results = C.load_json(json_path, rerun) if json_path.exists() else {}
     same = {k: results.get(k) for k in ("rollouts", "horizon", "seeds")} == {k: cfg[k] for k in ("rollouts", "horizon", "seeds")}
     if not same and results:
         print(f"{json_path}: made with other rollouts/horizon/seeds; starting it afresh")
@@ -408,7 +421,7 @@ def evaluate_method(args, cfg, method, out, ceiling) -> Path:
                   f"{t['loop_s']:.1f} s = {t['steps_per_s']:.2f} steps/s with {t['envs']} envs in lockstep "
                   f"(ViT-only bound {t['vit_only_steps_per_s']} steps/s)")
         # re-read before writing: another 05 (e.g. a second fold's lane) may have added its objects meanwhile
-        on_disk = json.loads(json_path.read_text()) if json_path.exists() else {}
+        on_disk = C.load_json(json_path, rerun) if json_path.exists() else {}
         if all(on_disk.get(k) == results[k] for k in ("rollouts", "horizon", "seeds")):
             results["objects"] = {**on_disk.get("objects", {}), **results["objects"]}
         results["objects"][key] = entry
@@ -436,14 +449,14 @@ def main():
         raise C.DVKError("--pipeline alternates worker processes: add --workers")
     if cfg["rollouts"] < 1 or cfg["horizon"] < 1 or args.envs < 1:
         raise C.DVKError("--rollouts, --horizon and --envs must be >= 1")
-    out = C.ensure_writable_dir(args.results)
+    for method in args.methods:                      # a typo fails here, before any work or folder
+        C.parse_method(method)
+    out = args.results                               # created by the first write, after the policies load
     ceiling_path = args.ceiling or out / "expert_ceiling.json"
-    ceiling = json.loads(ceiling_path.read_text()) if ceiling_path.exists() else {}
+    ceiling = C.load_json(ceiling_path, C.command("01_collect_demos.py", args.preset, ceiling=True,
+                                                  results=out)) if ceiling_path.exists() else {}
     C.seed_everything(0)
     torch.set_num_threads(args.threads)
-
-    for method in args.methods:                      # a typo fails here, before any work
-        C.parse_method(method)
 
     # 2-4. each method: its policies through the closed loop, its table
     for method in (["expert"] if args.expert else args.methods):

@@ -1,11 +1,18 @@
 """Shared mechanics of the DVK pipeline (paper: "Generalizable Imitation Learning Through
-Pre-Trained Representations"). Each numbered stage script imports from here:
+Pre-Trained Representations"). Each numbered stage script imports from here. Sections, in order:
 
-  objects      the 24 benchmark objects (Sec. V), the intra/inter splits, the asset resolver and
-               the GSO-folder -> robosuite object builder
-  environment  Panda + OSC_POSITION grasp-and-lift task with one fixed RGB camera (Sec. V "Task")
-  expert       a privileged scripted grasp expert that stands in for the paper's spacemouse demos
-  io           presets, atomic .npz writes, one-line user errors, seeding
+  errors and I/O  one-line user errors (DVKError, run_main), atomic writes, checked .npz loading,
+                  progress bars, the named presets
+  objects         the 24 benchmark objects (Sec. V), the intra/inter splits, the asset resolver and
+                  the GSO-folder -> robosuite object builder
+  environment     Panda + OSC_POSITION grasp-and-lift task with one fixed RGB camera (Sec. V "Task")
+  expert          a privileged scripted grasp expert that stands in for the paper's spacemouse demos
+  vision          the hand-written ViT-S and its weight loaders, feature extraction (Sec. III),
+                  K-Means, the saliency vote and the keypoint argmax (Sec. IV)
+  policy          method ids, the frozen-ViT states, the image encoders of the baselines, the MLP
+                  and RNN-GMM heads, policy.pt (Sec. IV "Policy Learning", Sec. V-VI)
+  harness         the closed-loop lockstep rollouts of many envs with one batched encoder call
+  env workers     environments in worker processes (05_evaluate.py --workers)
 
 Read top to bottom; every function is used by at least one stage script or test.
 """
@@ -14,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import difflib
 import hashlib
+import http.client
 import importlib.util
 import json
 import logging
@@ -25,7 +33,10 @@ import shutil
 import sys
 import tempfile
 import time
+import urllib.parse
 import urllib.request
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -61,12 +72,7 @@ def run_main(main):
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
-    try:
-        import torch
-
-        torch.manual_seed(seed)
-    except ImportError:
-        pass
+    torch.manual_seed(seed)
 
 
 def ensure_writable_dir(path: Path) -> Path:
@@ -118,13 +124,66 @@ def save_figure_atomic(fig, path: Path, dpi: int = 110) -> None:
     plt.close(fig)
 
 
-def load_npz(path: Path, what_to_run: str) -> dict:
-    """Load a stage output; a missing file names the command that makes it."""
+def load_npz(path: Path, what_to_run: str, require: tuple = ()) -> dict:
+    """Load a stage output; a missing, empty, truncated or foreign file (no `require` keys) is one
+    line that names the command that makes it."""
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise DVKError(f"{path} not found; run `{what_to_run}` first")
-    with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise ValueError("a bare .npy array, not an .npz archive")
+            out = {k: data[k] for k in data.files}        # reads every array: a cut file fails here
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        why = "empty" if path.stat().st_size == 0 else f"truncated or not an .npz: {type(e).__name__}"
+        raise DVKError(f"{path} is unreadable ({why}); delete it and rerun `{what_to_run}`") from None
+    missing = [k for k in require if k not in out]
+    if missing:
+        raise DVKError(f"{path} lacks {', '.join(map(repr, missing))} (another stage's file?); rerun `{what_to_run}`")
+    return out
+
+
+def load_json(path: Path, what_to_run: str) -> dict:
+    """A JSON output of this project (results, the expert ceiling); a broken one is one line."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise DVKError(f"{path} is unreadable ({type(e).__name__}); delete it and rerun `{what_to_run}`") from None
+
+
+def command(script: str, preset: str | None = None, objects=None, **flags) -> str:
+    """The command line a hint names, carrying the user's preset (a hint without it would start a
+    run of the default size): command("01_collect_demos.py", "tiny", ["Mug D"], out="demos") ->
+    'python 01_collect_demos.py --preset tiny --objects "Mug D" --out demos'."""
+    parts = ["python", script] + ([f"--preset {preset}"] if preset else [])
+    if objects:
+        parts.append("--objects " + " ".join(f'"{o}"' if " " in o else o for o in objects))
+    for k, v in flags.items():
+        if v is None or v is False:
+            continue
+        parts.append(f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}"))
+    return " ".join(parts)
+
+
+def load_demo(path: Path, what_to_run: str) -> dict:
+    """A stage-01 demo file, checked: images uint8 T x H x W x 3, proprio T x 9 and actions T x 4
+    finite floats, episode_starts spanning the T frames."""
+    d = load_npz(path, what_to_run, require=("images", "proprio", "actions", "episode_starts"))
+    img, pro, act, st = d["images"], d["proprio"], d["actions"], d["episode_starts"]
+    T = len(img) if img.ndim else 0
+    problem = None
+    if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3 or T == 0:
+        problem = f"'images' should be uint8 T x H x W x 3 with T > 0, got {img.dtype} {img.shape}"
+    elif pro.shape != (T, 9) or act.shape != (T, 4):
+        problem = f"'proprio' {pro.shape} / 'actions' {act.shape} should be {T} x 9 / {T} x 4"
+    elif pro.dtype.kind != "f" or act.dtype.kind != "f" or not (np.isfinite(pro).all() and np.isfinite(act).all()):
+        problem = "'proprio' / 'actions' should be finite floats (found NaN/inf or a non-float dtype)"
+    elif st.ndim != 1 or len(st) < 2 or st[0] != 0 or st[-1] != T or (np.diff(st) <= 0).any():
+        problem = f"'episode_starts' {st[:3]}...{st[-1:]} should rise from 0 to its {T} frames"
+    if problem:
+        raise DVKError(f"{path}: {problem}; recollect it: {what_to_run} --force")
+    return d
 
 
 def progress(iterable=None, disable: bool = False, **kwargs):
@@ -134,7 +193,8 @@ def progress(iterable=None, disable: bool = False, **kwargs):
     return tqdm(iterable, disable=disable or os.environ.get("DVK_PROGRESS") == "0", dynamic_ncols=True, **kwargs)
 
 
-# Named presets: the only configuration beyond argparse. Each stage reads its own entries.
+# Named presets of the data stages 01-03 (objects, demos, image sizes); 04 and 05 keep their own
+# training / evaluation tables (04's TRAIN, IMAGE, RNN; 05's EVAL) under the same three names.
 #   tiny  - CI smoke run: 2 training objects, 2 demos each, small images (minutes)
 #   cpu   - what a 2-core laptop runs in hours
 #   paper - the paper's protocol (Sec. V-VI): 60 demos per object, 50 rollouts x 3 seeds
@@ -155,7 +215,8 @@ PRESETS = {
 # Objects (paper Sec. V, Fig. 4): 24 GSO objects, intra-class folds, inter-class split
 # ---------------------------------------------------------------------------------------------
 
-# paper name -> GSO folder (../shared/gso/SOURCES.md). None = no GSO object identified.
+# paper name -> the Google Scanned Objects folder chosen for it. None = no GSO object was identified
+# (Kidcup): stage 05 lists it as missing and leaves it out of every average.
 PAPER_OBJECTS: dict[str, str | None] = {
     "Mug A": "ACE_Coffee_Mug_Kristen_16_oz_cup",
     "Mug B": "Cole_Hardware_Mug_Classic_Blue",
@@ -210,14 +271,37 @@ def cache_root() -> Path:
     return Path(os.environ.get("DVK_CACHE", Path.home() / ".cache" / "dvk"))
 
 
+def canonical_name(name: str) -> str:
+    """A paper name or GSO folder name in any letter case -> its spelling in PAPER_OBJECTS or on
+    disk ("mug d" -> "Mug D"); an unknown name comes back unchanged."""
+    if name in PAPER_OBJECTS:
+        return name
+    lower = name.strip().casefold()
+    for known in [*PAPER_OBJECTS, *available_folders()]:
+        if known.casefold() == lower:
+            return known
+    return name
+
+
 def folder_name(name: str) -> str:
-    """Paper name ("Mug D") or GSO folder name -> GSO folder name."""
+    """Paper name ("Mug D", any case) or GSO folder name -> GSO folder name."""
+    name = canonical_name(name)
     if name in PAPER_OBJECTS:
         folder = PAPER_OBJECTS[name]
         if folder is None:
-            raise DVKError(f"object {name!r} has no identified GSO folder (see ../shared/gso/SOURCES.md)")
+            raise DVKError(f"object {name!r} has no assets: no Google Scanned Object was identified for it, "
+                           "so it cannot be built; drop it from --objects")
         return folder
     return name
+
+
+def known_folder(name: str) -> str:
+    """folder_name() for the stages that read earlier outputs (02-04): a name that is neither a paper
+    object nor an object folder here ends in the same one line as in stage 01, with close matches."""
+    folder = folder_name(name)
+    if folder in PAPER_OBJECTS.values() or folder in available_folders():
+        return folder
+    return resolve_object(name, download=False).name           # raises with close matches
 
 
 def display_name(folder: str) -> str:
@@ -237,8 +321,8 @@ def assets_root() -> Path | None:
         return None
     root = Path(root).resolve()          # absolute: the generated MJCF names mesh files by path
     if not root.is_dir():
-        raise DVKError(f"DVK_ASSETS={root} is not a directory; point it at a GSO folder tree, e.g. "
-                       "export DVK_ASSETS=../shared/gso")
+        raise DVKError(f"DVK_ASSETS={root} is not a directory; point it at a folder of GSO object folders "
+                       "(each with model.obj and model_collision_*.obj)")
     return root
 
 
@@ -254,11 +338,12 @@ def download_object(folder: str, dest_root: Path) -> Path:
     """Fetch one object of kevinzakka/mujoco_scanned_objects (model.obj, texture.png,
     model_collision_*.obj) into dest_root/folder. Needs network access (not available in CI)."""
     dest = dest_root / folder
-    tmp = Path(tempfile.mkdtemp(dir=ensure_writable_dir(dest_root), prefix=f".{folder}."))
+    tmp = Path(tempfile.mkdtemp(dir=ensure_writable_dir(dest_root), prefix=".download."))
     try:
         def fetch(file: str) -> bool:
+            url = GSO_RAW.format(name=urllib.parse.quote(folder), file=file)
             try:
-                with urllib.request.urlopen(GSO_RAW.format(name=folder, file=file), timeout=30) as r:
+                with urllib.request.urlopen(url, timeout=30) as r:
                     (tmp / file).write_bytes(r.read())
                 return True
             except urllib.error.HTTPError as e:
@@ -275,32 +360,39 @@ def download_object(folder: str, dest_root: Path) -> Path:
         if i == 0:
             raise DVKError(f"{folder!r}: no collision pieces at the source")
         os.replace(tmp, dest)
-    except (urllib.error.URLError, OSError) as e:
-        raise DVKError(f"could not download {folder!r} ({e}); set DVK_ASSETS to a local GSO tree")
+    except (urllib.error.URLError, http.client.HTTPException, OSError, ValueError) as e:
+        raise DVKError(f"could not download {folder!r} ({type(e).__name__}: {e})") from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return dest
 
 
+GSO_FOLDER = re.compile(r"[A-Za-z0-9_\-]+")     # GSO folder names: ASCII letters, digits, _ and -
+
+
 def resolve_object(name: str, download: bool = True) -> Path:
     """Find an object's folder: $DVK_ASSETS/<folder>, then $DVK_CACHE/gso/<folder>, then download
-    it from the canonical source. An unknown name ends in one line with close matches."""
+    it from the canonical source (only names that can be GSO folders: no spaces, ASCII). Names
+    match in any letter case; an unknown name ends in one line with close matches."""
+    name = canonical_name(name)
     folder = folder_name(name)
     root = assets_root()
     for base in [root, cache_root() / "gso"]:
         if base is not None and _is_object_folder(base / folder):
             return base / folder
     known = sorted(set(PAPER_OBJECTS) | set(available_folders()))
-    close = [] if name in known else difflib.get_close_matches(name, known, n=3, cutoff=0.5)
-    hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
-    if download and os.environ.get("DVK_OFFLINE") != "1":
+    by_case = {k.casefold(): k for k in known}
+    close = [by_case[c] for c in difflib.get_close_matches(name.casefold(), list(by_case), n=3, cutoff=0.5)]
+    hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close and name not in known else ""
+    where = f"under DVK_ASSETS={root}" if root else "(DVK_ASSETS is not set)"
+    if download and os.environ.get("DVK_OFFLINE") != "1" and GSO_FOLDER.fullmatch(folder):
         try:
             return download_object(folder, cache_root() / "gso")
         except DVKError as e:
-            raise DVKError(f"object {name!r} not found under DVK_ASSETS={root}{hint}; {e}") from None
-    raise DVKError(f"object {name!r} not found under DVK_ASSETS={root}{hint}; "
-                   "set DVK_ASSETS to a folder of GSO objects (e.g. export DVK_ASSETS=../shared/gso)")
+            raise DVKError(f"object {name!r} not found {where}{hint}; {e}") from None
+    raise DVKError(f"object {name!r} not found {where}{hint}; name a paper object (e.g. \"Mug D\") or a "
+                   "GSO folder, and point DVK_ASSETS at a folder of GSO objects")
 
 
 # --- mesh geometry (plain numpy: the builder needs bounding boxes, volumes and hull planes) ---
@@ -356,7 +448,8 @@ def load_geometry(name: str) -> ObjectGeometry:
     return ObjectGeometry(path.name, path, centre, hi - lo, hulls, np.asarray(volumes), tex if tex.exists() else None)
 
 
-OBJECT_MASS = 0.3                         # kg, spread over the pieces by volume (DESIGN.md)
+OBJECT_MASS = 0.3                         # kg, spread over the pieces by volume (the hulls fill
+                                          # cavities, so a density would overweight hollow objects)
 OBJECT_FRICTION = "1.5 0.01 0.0001"       # sliding, torsional, rolling; with condim 4
 UNTEXTURED_RGBA = "0.55 0.55 0.6 1"
 
@@ -426,7 +519,7 @@ def build_object(name: str):
 CONTROL_HZ = 20
 TABLE_TOP_Z = 0.8            # robosuite TableArena offset: the table surface height (m)
 LIFT_SUCCESS_M = 0.10        # success: object raised >= 10 cm above where it rested
-HORIZON = 200                # steps (10 s); scripted successes take ~100 (DESIGN.md)
+HORIZON = 200                # steps (10 s); the expert's successful episodes take 94-100 steps
 CAMERA_NAME = "dvk_cam"
 START_EEF = (-0.20, 0.0, 1.13)  # gripper start: behind the object and above the tallest one
 # Looks at a point 12 cm above the table centre from the front-right, slightly wide, so the whole
@@ -437,16 +530,22 @@ CAMERA_FOVY = 45.0
 
 
 def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """MuJoCo camera quaternion (w x y z) that looks from pos at target (camera looks along -z)."""
+    """MuJoCo camera quaternion (w x y z) that looks from pos at target (camera looks along -z,
+    image up towards `up`; straight down or up, where `up` is the view axis, world y is image up)."""
+    import mujoco
+
     pos, target, up = (np.asarray(v, dtype=float) for v in (pos, target, up))
     z = pos - target
     z /= np.linalg.norm(z)
     x = np.cross(up, z)
+    if np.linalg.norm(x) < 1e-9:                 # looking along `up`: any image-up works, take world y
+        x = np.cross((0.0, 1.0, 0.0), z)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=1)  # columns = camera axes in world
-    w = math.sqrt(max(1e-12, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+    R = np.stack([x, y, z], axis=1)              # 3 x 3, columns = camera axes in world
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R.flatten())       # row-major 9 -> w x y z, robust for every rotation
+    return quat
 
 
 def camera_spec() -> dict:
@@ -546,7 +645,7 @@ def _grasp_lift_env_class():
                              camera_attribs={"fovy": str(CAMERA_FOVY)})
             self.obj, self.geometry = build_object(self.object_name)
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=self.obj)
-            # Fast rendering (DESIGN.md): no multisampling and no reflections, ~4x cheaper per frame.
+            # Fast rendering: no multisampling and no reflections, ~4x cheaper per frame (~120 -> ~30 ms CPU).
             root = self.model.root
             visual = root.find("visual")
             if visual is None:
@@ -1023,14 +1122,13 @@ class ViT(nn.Module):
         x = torch.cat([self.cls_token.expand(B, -1, -1), x], dim=1)  # B x 1+P x 384
         return x + self.pos_embed_for(H // p, W // p)
 
-    def forward_features(self, x, heads=None):
+    def forward_features(self, x):
         """Last-block features of a normalised image batch x (B x 3 x H x W).
 
         keys: the 'key' facet of the last block (k of its qkv, heads concatenated), B x N*N x 384.
         saliency: the last block's softmaxed [CLS]->patch attention averaged over all heads, then
           min-max normalised per image to [0, 1] (Amir et al.; paper Sec. IV, tau applies to this),
-          B x N*N, float32. heads: optional subset of heads to average (Amir et al. use heads
-          0, 2, 4, 5 of dino_vits8); default all.
+          B x N*N, float32 (all 6 heads; Amir et al. average heads 0, 2, 4, 5 of dino_vits8).
         cls / patches: the final (normed) [CLS] and patch tokens.
         """
         x = self.tokens(x)
@@ -1038,7 +1136,6 @@ class ViT(nn.Module):
             x, _, _ = blk(x)
         x, keys, att = self.blocks[-1](x, explicit=True)   # att: B x H x 1+P x 1+P (float32)
         x = self.norm(x)                                    # B x 1+P x 384
-        att = att if heads is None else att[:, list(heads)]
         sal = att[:, :, 0, 1:].mean(1)                      # B x P
         lo, hi = sal.amin(1, keepdim=True), sal.amax(1, keepdim=True)
         sal = (sal - lo) / (hi - lo).clamp_min(1e-12)       # B x P in [0, 1]
@@ -1214,19 +1311,15 @@ def load_vit(backbone: str = "dinov2_vits14_imgfocus", weights: str | None = Non
 
 # --- feature extraction (paper Sec. III: the N x N grid of last-layer 'key' descriptors) ---------
 
-@torch.inference_mode()
-def _frames_bar(total, enabled):  # (extract_features' `progress` argument shadows the function)
-    return progress(total=total, unit="frame", desc="features", smoothing=0.1, disable=not enabled)
-
-
 def gem_pool(patches, p: float = 3.0, eps: float = 1e-6):
     """Generalized-mean pooling of patch tokens (B x P x D -> B x D): (mean_i max(x_i, eps)^p)^(1/p);
     p = 3 as in image retrieval; the [CLS]+GeM ablation of the paper (Sec. VI, Table III)."""
     return patches.float().clamp_min(eps).pow(p).mean(1).pow(1.0 / p)
 
 
+@torch.inference_mode()
 def extract_features(model, images_uint8, image_size: int, batch_size=16, dtype=None,
-                     progress=True, mean=IMAGENET_MEAN, std=IMAGENET_STD, pooled=False):
+                     show_progress=True, mean=IMAGENET_MEAN, std=IMAGENET_STD, pooled=False):
     """Keys and saliency of every frame (and, with pooled=True, the [CLS] token and GeM-pooled
     patch tokens that the ablations feed to the policy instead of keypoints).
 
@@ -1253,7 +1346,7 @@ def extract_features(model, images_uint8, image_size: int, batch_size=16, dtype=
     keys = np.empty((T, N, N, 384), np.float16)
     sal = np.empty((T, N, N), np.float16)
     cls, gem = np.empty((T, 384), np.float16), np.empty((T, 384), np.float16)
-    bar = _frames_bar(T, progress)
+    bar = progress(total=T, unit="frame", desc="features", smoothing=0.1, disable=not show_progress)
     for i in range(0, T, batch_size):
         x = torch.from_numpy(images[i:i + batch_size]).permute(0, 3, 1, 2).float() / 255  # B x 3 x H x W
         if x.shape[-2:] != (image_size, image_size):
@@ -1344,13 +1437,14 @@ def _kmeanspp(xn, k, gen, chunk):
     return C
 
 
-def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_points: int | None = None,
-           init_centroids=None, matmul_dtype=None, verbose=False) -> KMeansResult:
+def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_centroids=None,
+           matmul_dtype=None, bar: bool = False) -> KMeansResult:
     """Spherical K-Means: cosine similarity on L2-normalised rows, centroids renormalised.
 
     x: n x d (torch or numpy, any float dtype); k: number of clusters (paper Sec. IV: M).
-    Seeding: k-means++ on a random subset of init_points rows (default min(n, 256 k), as faiss
-    subsamples): seeding over all n rows would cost k full passes. init_centroids (k x d) skips it.
+    Seeding: k-means++ on a random subset of min(n, 256 k) rows, as faiss subsamples: seeding over
+    all n rows would cost k full passes. init_centroids (k x d) skips it. bar: a progress bar over
+    the Lloyd iterations (stage 03 shows it).
     Lloyd: assignment by a chunked matmul (chunk rows at a time; bf16 where the CPU is faster at
     it, see _fast_matmul_dtype), centroid = normalised sum of its points; stops early when no label
     changes. Empty clusters are re-seeded from the points farthest from their centroid.
@@ -1362,7 +1456,7 @@ def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_p
         raise DVKError(f"kmeans expects an n x d matrix, got shape {tuple(x.shape)}")
     n, d = x.shape
     if not 1 <= k <= n:
-        raise DVKError(f"kmeans: k={k} clusters but only {n} points; lower M (--n-clusters) "
+        raise DVKError(f"kmeans: k={k} clusters but only {n} points; lower --M "
                        f"or use more frames")
     xn = torch.empty(n, d)                                   # n x d float32, unit rows
     for i in range(0, n, chunk):                             # in place: big temporaries are slow
@@ -1382,12 +1476,14 @@ def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_p
         if C.shape != (k, d):
             raise DVKError(f"kmeans: init_centroids must be {k} x {d}, got {tuple(C.shape)}")
     else:
-        m = min(n, init_points or 256 * k)
+        m = min(n, 256 * k)
         sub = torch.randperm(n, generator=gen)[:m] if m < n else torch.arange(n)
         C = _kmeanspp(xn[sub], k, gen, chunk)                # k x d
 
     labels, reseeded, it = None, 0, 0
+    lloyd = progress(total=iters, desc=f"K-Means (M={k})", unit="iter", disable=not bar)
     for it in range(1, iters + 1):
+        lloyd.update(1)
         new, cos = _best_centroid(xn, xl, C, chunk)          # n, n
         if labels is not None and torch.equal(new, labels):
             it -= 1
@@ -1403,9 +1499,7 @@ def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_p
             S[empty] = xn[far]
             reseeded += len(empty)
         C = F.normalize(S, dim=1)
-        if verbose:
-            print(f"kmeans iter {it}: inertia {float((1 - cos).sum()):.1f} (previous centroids), "
-                  f"{len(empty)} empty")
+    lloyd.close()
     labels, cos = _best_centroid(xn, xl, C, chunk, exact=True)
     return KMeansResult(C, labels, float((1 - cos.double()).sum()), it, reseeded)
 
@@ -1554,19 +1648,18 @@ class ViTStateEncoder:
     def __init__(self, kind: str, backbone: str, references, vit_image_size: int, weights=None,
                  dtype=torch.bfloat16):
         self.model, self.info = load_vit(backbone, weights, dtype=dtype)
-        self.kind, self.image_size, self.dtype, self.seconds, self.calls = kind, vit_image_size, dtype, 0.0, 0
+        self.kind, self.image_size, self.dtype, self.seconds = kind, vit_image_size, dtype, 0.0
         self.references = torch.as_tensor(np.asarray(references, dtype=np.float32))   # m x 384
 
     def __call__(self, images_uint8: np.ndarray):
         """B x H x W x 3 uint8 -> (state B x D, keypoints B x m x 2 or None)."""
         t = time.perf_counter()
         f = extract_features(self.model, images_uint8, self.image_size, batch_size=len(images_uint8),
-                             dtype=self.dtype, progress=False, pooled=self.kind != "dvk")
+                             dtype=self.dtype, show_progress=False, pooled=self.kind != "dvk")
         feats = dict(zip(("keys", "saliency", "cls", "gem"), f))
         kp = keypoints_from_keys(feats["keys"], self.references) if self.kind == "dvk" else None  # B x m x 2
         state = kp.flatten(1) if kp is not None else vit_state_offline(self.kind, feats, None)
         self.seconds += time.perf_counter() - t
-        self.calls += 1
         return state, kp
 
 
@@ -1985,9 +2078,8 @@ class LivePolicy:
     call (the frozen ViT for dvk/cls/cls_gem, resize for image encoders) -> the head -> actions.
     The RNN head keeps an LSTM state per env slot and, as robomimic's rollouts, restarts it every
     seq_len steps (it was trained on windows of seq_len steps from a zero state)."""
-    needs_images = True
 
-    def __init__(self, model: BCPolicy, meta: dict, vit: ViTStateEncoder | None = None):
+    def __init__(self, model: BCPolicy, vit: ViTStateEncoder | None = None):
         self.model, self.vit, self.seq_len = model, vit, model.spec.get("seq_len", 0)
         self.resize = model.image_encoder.resize if model.image_encoder is not None else None
         self.state, self.count = {}, {}
@@ -2039,7 +2131,7 @@ def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None) -> 
             cache[key] = ViTStateEncoder(model.spec["encoder"], meta["backbone"], meta["references"].numpy(),
                                          meta["vit_image_size"])
         vit = cache[key]
-    return LivePolicy(model, meta, vit)
+    return LivePolicy(model, vit)
 
 
 class ExpertPolicy:
@@ -2047,7 +2139,6 @@ class ExpertPolicy:
     sweep of 01_collect_demos.py --ceiling): before each rollout it rehearses in the rollout's own
     env (camera off), then the harness resets the env and the chosen plan is executed step by step
     through the same loop as a learned policy. Same yaws -> same successes as the ceiling."""
-    needs_images = False
 
     def __init__(self, envs, tries: int = 6):
         self.experts = [ScriptedExpert(e, np.random.default_rng(0), noise=False, tries=tries) for e in envs]

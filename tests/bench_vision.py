@@ -43,9 +43,9 @@ def bench_extract(frames, threads):
         model = model32.to(dtype) if dtype != torch.float32 else model32
         for bs in (16, 1):
             n = frames if bs == 16 else max(4, frames // 4)
-            extract_features(model, images[:bs], 224, batch_size=bs, progress=False)  # warm-up
+            extract_features(model, images[:bs], 224, batch_size=bs, show_progress=False)  # warm-up
             t = time.perf_counter()
-            extract_features(model, images[:n], 224, batch_size=bs, progress=False)
+            extract_features(model, images[:n], 224, batch_size=bs, show_progress=False)
             dt = time.perf_counter() - t
             rows.append((str(dtype).split(".")[1], bs, n / dt))
             print(f"extract dinov2_vits14_imgfocus 224px (16x16) {rows[-1][0]:8s} batch {bs:2d}: "

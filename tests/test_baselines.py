@@ -106,7 +106,7 @@ def test_rnn_policy_restarts_its_state_every_sequence_and_per_env():
     windows of seq_len from a zero state): step seq_len + 1 acts as step 1 on the same inputs, and
     another slot's steps do not disturb it."""
     spec = dict(encoder="scratch", head="rnn", hidden=[], rnn_hidden=16, rnn_layers=2, gmm_modes=5, seq_len=3)
-    policy = C.LivePolicy(C.BCPolicy(spec).eval(), {})
+    policy = C.LivePolicy(C.BCPolicy(spec).eval())
     rng = np.random.default_rng(0)
     obs = [dict(dvk_cam_image=rng.integers(0, 256, (96, 96, 3), dtype=np.uint8), robot0_eef_pos=rng.normal(size=3),
                 robot0_eef_quat=rng.normal(size=4), robot0_gripper_qpos=rng.normal(size=2)) for _ in range(4)]

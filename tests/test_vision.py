@@ -286,19 +286,19 @@ def smooth_images(T=4, H=96, W=128, seed=0):
 def test_extract_features_and_bf16_agrees(imgfocus):
     model, info = imgfocus
     images = smooth_images()
-    keys, sal = extract_features(model, images, 112, batch_size=3, progress=False)
+    keys, sal = extract_features(model, images, 112, batch_size=3, show_progress=False)
     assert keys.shape == (4, 8, 8, 384) and keys.dtype == np.float16
     assert sal.shape == (4, 8, 8) and sal.dtype == np.float16
     assert np.isclose(sal.reshape(4, -1).min(1), 0).all() and np.isclose(sal.reshape(4, -1).max(1), 1).all()
     # batching does not change the result
-    keys1, _ = extract_features(model, images, 112, batch_size=1, progress=False)
+    keys1, _ = extract_features(model, images, 112, batch_size=1, show_progress=False)
     assert np.abs(keys1.astype(np.float32) - keys).max() < 1e-2
     # full bf16 (weights + inputs) vs float32: per-patch cosine of the key facet
     model_bf16, _ = load_vit("dinov2_vits14_imgfocus", dtype=torch.bfloat16)
-    kb, sb = extract_features(model_bf16, images, 112, batch_size=4, progress=False)
+    kb, sb = extract_features(model_bf16, images, 112, batch_size=4, show_progress=False)
     cos = F.cosine_similarity(torch.from_numpy(kb).float(), torch.from_numpy(keys).float(), dim=-1)
     print(f"bf16 vs fp32 key cosine: min {cos.min():.5f} mean {cos.mean():.5f}")
     assert cos.min() >= 0.999
     assert np.abs(sb.astype(np.float32) - sal).max() < 0.05
     with pytest.raises(DVKError, match="multiple of the patch size"):
-        extract_features(model, images, 100, progress=False)
+        extract_features(model, images, 100, show_progress=False)

@@ -22,7 +22,7 @@ def dvk_policy(vit_image_size=112, m=20, seed=0):
     refs = torch.nn.functional.normalize(torch.randn(m, 384, generator=g), dim=1).numpy()     # m x 384
     torch.manual_seed(seed)
     model = C.BCPolicy({"encoder": "dvk", "head": "mlp", "state_dim": 2 * m, "hidden": [256, 256]}).eval()
-    return C.LivePolicy(model, {}, C.ViTStateEncoder("dvk", "dinov2_vits14_imgfocus", refs, vit_image_size))
+    return C.LivePolicy(model, C.ViTStateEncoder("dvk", "dinov2_vits14_imgfocus", refs, vit_image_size))
 
 
 class StandStill:
