@@ -105,9 +105,12 @@ def load_seed_policies(args, group, seeds):
         path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
         bench = f"--benchmark intra --fold {group['fold']}" if "fold" in group else "--benchmark inter"
         enc, head, M, m = C.parse_method(group["run"].split("_", 1)[1])
-        refs_flag = f" --references features/references_M{M}m{m}.npz (made by 03 --M {M} --m {m})" if M else ""
-        model, meta = C.load_policy(path, f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} "
-                                          f"--head {head} --seed {s} --runs {args.runs}{refs_flag}")
+        train = f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} --head {head} --seed {s} --runs {args.runs}"
+        if M:                                        # an M/m ablation trains on its own references
+            refs_mm = f"features/references_M{M}m{m}.npz"
+            train = (f"{C.command('03_cluster_references.py', args.preset, M=M, m=m, out=refs_mm)} && "
+                     f"{train} --references {refs_mm}")
+        model, meta = C.load_policy(path, train)
         if args.references is not None and meta["encoder"] in C.VIT_STATES:
             refs = C.load_npz(args.references, C.command("03_cluster_references.py", args.preset, out=args.references),
                               require=("reference_features", "backbone"))

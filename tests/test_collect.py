@@ -1,23 +1,12 @@
 """Stage 01 end to end at the tiny preset: well-formed demo files whose episodes lift the object,
 and one clear line (exit 2, no traceback) for each error a user can cause."""
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import common as C
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_stage(*args, env=None):
-    full_env = {**os.environ, **(env or {})}
-    return subprocess.run([sys.executable, str(ROOT / "01_collect_demos.py"), *args], cwd=ROOT,
-                          capture_output=True, text=True, env=full_env, timeout=900)
+from conftest import run_script, user_error
 
 
 def test_tiny_collection_writes_well_formed_npz(tiny_demos):
@@ -51,37 +40,29 @@ def test_tiny_collection_writes_well_formed_npz(tiny_demos):
 
 def test_existing_output_is_skipped_unless_forced(tiny_demos):
     out, _ = tiny_demos
-    result = run_stage("--preset", "tiny", "--out", str(out))
-    assert result.returncode == 0
+    result = run_script("01_collect_demos.py", "--preset", "tiny", "--out", out)
     assert "exists, skipping" in result.stdout and "--force" in result.stdout
 
 
-def one_line_error(result):
-    assert result.returncode == 2, result.stderr[-2000:]
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    return lines[0]
-
-
 def test_unknown_object_lists_close_matches(tmp_path):
-    line = one_line_error(run_stage("--objects", "Mug Q", "--out", str(tmp_path)))
+    line = user_error("01_collect_demos.py", "--objects", "Mug Q", "--out", str(tmp_path))
     assert "did you mean" in line and "'Mug B'" in line and "DVK_ASSETS" in line
 
 
 def test_missing_assets_folder(tmp_path):
-    line = one_line_error(run_stage("--preset", "tiny", "--out", str(tmp_path), env={"DVK_ASSETS": "/nonexistent/gso"}))
+    line = user_error("01_collect_demos.py", "--preset", "tiny", "--out", tmp_path, env={"DVK_ASSETS": "/nonexistent/gso"})
     assert "DVK_ASSETS=/nonexistent/gso is not a directory" in line
 
 
 def test_unwritable_output_dir(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
-    line = one_line_error(run_stage("--preset", "tiny", "--out", str(blocker / "demos")))
+    line = user_error("01_collect_demos.py", "--preset", "tiny", "--out", str(blocker / "demos"))
     assert "not writable" in line
 
 
 def test_untrained_object_has_no_expert(tmp_path):
-    line = one_line_error(run_stage("--objects", "Bell", "--demos", "1", "--out", str(tmp_path)))
+    line = user_error("01_collect_demos.py", "--objects", "Bell", "--demos", "1", "--out", str(tmp_path))
     assert "no handle" in line
     assert not list(tmp_path.glob("*.npz"))
 

@@ -52,7 +52,11 @@ def test_recentred_mass_and_pieces():
     assert np.allclose(geom.extents, [0.356, 0.204, 0.055], atol=0.005)    # SOURCES.md geometry table
     xml = C.object_mjcf(geom)
     masses = [float(tok.split('"')[1]) for tok in xml.split() if tok.startswith('mass="')]
-    assert len(masses) == len(geom.hulls) and abs(sum(masses) - C.OBJECT_MASS) < 1e-4
+    assert len(masses) == len(geom.hulls)
+    # what the simulator compiled (robosuite may add or recompute masses): the object body weighs 0.3 kg
+    env = C.make_env("Pan", render=False)
+    assert abs(float(env.sim.model.body_mass[env.obj_body_id]) - C.OBJECT_MASS) < 1e-3
+    env.close()
 
 
 def test_any_gso_folder_name_works_and_unknown_names_fail_clearly():
@@ -60,8 +64,31 @@ def test_any_gso_folder_name_works_and_unknown_names_fail_clearly():
     assert path.name == "Threshold_Porcelain_Teapot_White"
     with pytest.raises(C.DVKError, match="did you mean 'Mug [ABCD]'"):
         C.resolve_object("Mug Z")
-    with pytest.raises(C.DVKError, match="no identified GSO folder"):
+    with pytest.raises(C.DVKError, match="no assets"):
         C.resolve_object("Kidcup")
+    assert C.resolve_object("mug d").name == C.PAPER_OBJECTS["Mug D"]           # any letter case
+    assert C.resolve_object("room_essentials_mug_white_yellow").name == C.PAPER_OBJECTS["Mug D"]
+
+
+@pytest.mark.parametrize("name", ["Mug Z", "mug z", "Müg D", "Mug/D", "../Mug D"])
+def test_names_that_cannot_be_gso_folders_never_reach_the_network(monkeypatch, name):
+    """Spaces, slashes or non-ASCII letters cannot be in a GSO folder name: even with downloads
+    allowed, the resolver answers with close matches instead of building a URL from them."""
+    monkeypatch.delenv("DVK_OFFLINE", raising=False)
+    monkeypatch.setattr(C, "download_object", lambda *a: pytest.fail("tried to download"))
+    with pytest.raises(C.DVKError, match="did you mean 'Mug D'|did you mean 'Mug [ABC]'"):
+        C.resolve_object(name)
+
+
+def test_look_at_quat_is_finite_looking_straight_down():
+    import mujoco
+    for pos, target in [((0, 0, 2), (0, 0, 0)), ((0, 0, 0), (0, 0, 2)), (C.CAMERA_POS, C.CAMERA_TARGET)]:
+        q = C.look_at_quat(pos, target)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, q)
+        view = -R.reshape(3, 3)[:, 2]                                  # the camera looks along its -z
+        want = np.subtract(target, pos) / np.linalg.norm(np.subtract(target, pos))
+        assert np.isfinite(q).all() and abs(np.linalg.norm(q) - 1) < 1e-9 and np.allclose(view, want)
 
 
 def test_image_is_flipped_upright():

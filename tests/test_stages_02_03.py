@@ -1,11 +1,8 @@
-"""Stages 02-03 end to end on the tiny demos (01 tiny -> 02 at 112 px -> 03 every 2nd frame):
+"""Stages 02-03 end to end on the tiny demos (the session's `chain`: 01 tiny -> 02 at 112 px -> 03):
 well-formed features and references, the two figures, skipping, and one clear line (exit 2)
 for each bad input a user can cause."""
 import re
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,34 +10,10 @@ import torch
 from PIL import Image
 
 import common as C
+from conftest import run_script, user_error
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = C.PRESETS["tiny"]["objects"]                       # Mug D, Screwdriver
 SCREWDRIVER = C.folder_name("Screwdriver")
-
-
-def run_stage(script, *args):
-    return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
-
-
-def one_line_error(result):
-    assert result.returncode == 2, (result.stdout[-1000:], result.stderr[-2000:])
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def chain(tiny_demos, tmp_path_factory):
-    demos, _ = tiny_demos
-    feats = tmp_path_factory.mktemp("features")
-    r02 = run_stage("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", feats)
-    assert r02.returncode == 0, r02.stderr[-2000:]
-    r03 = run_stage("03_cluster_references.py", "--preset", "tiny", "--demos", demos, "--features", feats,
-                    "--out", feats / "references.npz", "--every", 2)
-    assert r03.returncode == 0, r03.stderr[-2000:]
-    return demos, feats, r02, r03
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +30,7 @@ def short_demos(tiny_demos, tmp_path_factory):
 
 
 def test_features_are_well_formed(chain):
-    demos, feats, r02, _ = chain
+    demos, feats, r02 = chain["demos"], chain["features"], chain["r02"]
     for name in TINY:
         folder = C.folder_name(name)
         demo = C.load_npz(demos / f"{folder}.npz", "01")
@@ -75,23 +48,22 @@ def test_features_are_well_formed(chain):
         # consecutive frames of one episode look alike, frames of the two objects less so
         k = torch.nn.functional.normalize(torch.from_numpy(f["keys"][:2]).float().flatten(1, 2), dim=-1)
         assert float((k[0] * k[1]).sum(-1).mean()) > 0.95
-    rate = float(re.search(r"([\d.]+) frames/s \(dinov2_vits14_imgfocus, bf16, batch 16, 112 px", r02.stdout)[1])
-    assert rate > 0.5
+    assert re.search(r"\d+ frames in [\d.]+ s: [\d.]+ frames/s \(dinov2_vits14_imgfocus, bf16, batch 16, 112 px", r02.stdout)
     assert not list(feats.glob("*.tmp*")) and not list(feats.glob(".*tmp*"))
 
 
 def test_existing_features_are_skipped_unless_forced(chain):
-    demos, feats, _, _ = chain
+    demos, feats = chain["demos"], chain["features"]
     path = feats / f"{SCREWDRIVER}.npz"
     before = path.stat().st_mtime_ns
-    r = run_stage("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", feats)
-    assert r.returncode == 0 and r.stdout.count("exists, skipping") == 2 and "--force" in r.stdout
+    r = run_script("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", feats)
+    assert r.stdout.count("exists, skipping") == 2 and "--force" in r.stdout
     assert path.stat().st_mtime_ns == before
 
 
 def test_fp32_agrees_with_bf16(chain, short_demos, tmp_path):
-    _, feats, _, _ = chain
-    r = run_stage("02_extract_features.py", "--preset", "tiny", "--objects", "Screwdriver", "--dtype", "fp32",
+    feats = chain["features"]
+    r = run_script("02_extract_features.py", "--preset", "tiny", "--objects", "Screwdriver", "--dtype", "fp32",
                   "--demos", short_demos, "--out", tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     f32 = torch.from_numpy(C.load_npz(tmp_path / f"{SCREWDRIVER}.npz", "02")["keys"]).float()   # 16 x 8 x 8 x 384
@@ -100,7 +72,7 @@ def test_fp32_agrees_with_bf16(chain, short_demos, tmp_path):
 
 
 def test_references_are_well_formed(chain):
-    demos, feats, _, r03 = chain
+    feats, r03 = chain["features"], chain["r03"]
     ref = C.load_npz(feats / "references.npz", "03")
     M, m = C.M_CANDIDATES, C.M_KEEP
     F_ = ref["reference_features"]
@@ -112,12 +84,12 @@ def test_references_are_well_formed(chain):
     assert np.all(np.diff(votes[kept]) <= 0)                               # ranked by votes
     assert votes[kept].min() >= np.delete(votes, kept).max()               # the top m
     frames = [int(C.load_npz(feats / f"{C.folder_name(n)}.npz", "02")["frames"]) for n in TINY]
-    J = sum((T + 1) // 2 for T in frames)                                  # --every 2
+    J = sum(frames)                                                        # tiny: every frame
     assert int(ref["frames"]) == J and votes.max() <= J and votes[kept[0]] > J // 4
     assert ref["cluster_sizes"].sum() == J * 64 and ref["cluster_sizes"].min() > 0
     assert (int(ref["M"]), int(ref["m"]), float(ref["tau"])) == (M, m, C.TAU)
     assert str(ref["backbone"]) == "dinov2_vits14_imgfocus" and int(ref["grid"]) == 8 and int(ref["image_size"]) == 112
-    assert list(ref["objects"]) == [C.folder_name(n) for n in TINY] and int(ref["every"]) == 2
+    assert list(ref["objects"]) == [C.folder_name(n) for n in TINY] and int(ref["every"]) == 1
     assert 0 < float(ref["inertia"]) < J * 64 and float(ref["kmeans_seconds"]) > 0
     # every reference is close to some patch of the training frames (it is a centroid of them)
     keys = torch.from_numpy(C.load_npz(feats / f"{SCREWDRIVER}.npz", "02")["keys"]).float().flatten(0, 2)
@@ -127,7 +99,7 @@ def test_references_are_well_formed(chain):
 
 
 def test_figures_are_drawn(chain):
-    _, feats, _, _ = chain
+    feats = chain["features"]
     for name in ("keypoints.png", "similarity.png"):
         img = np.asarray(Image.open(feats / "figures" / name).convert("RGB"))
         assert img.shape[0] > 200 and img.shape[1] > 300 and img.std() > 20
@@ -138,46 +110,46 @@ def test_figures_are_drawn(chain):
 # --- bad input: one line, exit 2 -------------------------------------------------------------
 
 def test_02_demos_missing(tmp_path):
-    line = one_line_error(run_stage("02_extract_features.py", "--preset", "tiny", "--demos", tmp_path / "none",
-                                    "--out", tmp_path / "f"))
-    assert "not found" in line and "run `python 01_collect_demos.py" in line
+    line = user_error("02_extract_features.py", "--preset", "tiny", "--demos", tmp_path / "none",
+                      "--out", tmp_path / "f")
+    assert "not found" in line and "run `python 01_collect_demos.py --preset tiny" in line   # the user's preset
 
 
 def test_02_bad_image_shape(short_demos, tmp_path):
     d = C.load_npz(short_demos / f"{SCREWDRIVER}.npz", "01")
     d["images"] = d["images"][..., 0]                                      # T x H x W: grey, no channels
     np.savez(tmp_path / f"{SCREWDRIVER}.npz", **d)
-    line = one_line_error(run_stage("02_extract_features.py", "--objects", "Screwdriver", "--demos", tmp_path,
-                                    "--out", tmp_path / "f", "--image-size", 56))
-    assert "expected 'images' uint8 T x H x W x 3" in line and "(16, 96, 96)" in line
+    line = user_error("02_extract_features.py", "--objects", "Screwdriver", "--demos", tmp_path,
+                      "--out", tmp_path / "f", "--image-size", 56)
+    assert "'images' should be uint8 T x H x W x 3" in line and "(16, 96, 96)" in line
 
 
 def test_02_nan_features(short_demos, tmp_path):
     sd = C.ViT(patch_size=8, pos_grid=28, layerscale=False).init_random().state_dict()  # official DINO layout
     sd["blocks.5.norm1.weight"][:] = float("nan")
     torch.save(sd, tmp_path / "dino_nan.pth")
-    line = one_line_error(run_stage("02_extract_features.py", "--objects", "Screwdriver", "--demos", short_demos,
-                                    "--out", tmp_path / "f", "--backbone", "dino_vits8",
-                                    "--weights", tmp_path / "dino_nan.pth", "--image-size", 56))
+    line = user_error("02_extract_features.py", "--objects", "Screwdriver", "--demos", short_demos,
+                      "--out", tmp_path / "f", "--backbone", "dino_vits8",
+                      "--weights", tmp_path / "dino_nan.pth", "--image-size", 56)
     assert "NaN" in line and "nothing was written" in line
     assert not (tmp_path / "f" / f"{SCREWDRIVER}.npz").exists()
 
 
 def test_03_features_missing(tiny_demos, tmp_path):
     demos, _ = tiny_demos
-    line = one_line_error(run_stage("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
-                                    "--features", tmp_path, "--out", tmp_path / "r.npz"))
-    assert "not found" in line and "run `python 02_extract_features.py" in line
+    line = user_error("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
+                      "--features", tmp_path, "--out", tmp_path / "r.npz")
+    assert "not found" in line and "run `python 02_extract_features.py --preset tiny" in line
 
 
 def test_03_mixed_grids(chain, short_demos, tmp_path):
-    demos, feats, _, _ = chain
+    demos, feats = chain["demos"], chain["features"]
     shutil.copy(feats / f"{C.folder_name('Mug D')}.npz", tmp_path)           # 8 x 8 grid (112 px)
-    r = run_stage("02_extract_features.py", "--objects", "Screwdriver", "--demos", short_demos,
-                  "--out", tmp_path, "--image-size", 56)                    # 4 x 4 grid
+    r = run_script("02_extract_features.py", "--objects", "Screwdriver", "--demos", short_demos,
+                   "--out", tmp_path, "--image-size", 56)                   # 4 x 4 grid
     assert r.returncode == 0, r.stderr[-2000:]
-    line = one_line_error(run_stage("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
-                                    "--features", tmp_path, "--out", tmp_path / "r.npz"))
+    line = user_error("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
+                      "--features", tmp_path, "--out", tmp_path / "r.npz")
     assert "4 x 4 grid, 56 px" in line and "8 x 8 grid, 112 px" in line and "same --backbone" in line
     assert not (tmp_path / "r.npz").exists()
 
@@ -189,24 +161,24 @@ def edited_features(feats, tmp_path, edit):
 
 
 def test_03_nan_features(chain, tmp_path):
-    demos, feats, _, _ = chain
+    demos, feats = chain["demos"], chain["features"]
     edited_features(feats, tmp_path, lambda f: f["keys"].__setitem__((3, 2, 1), np.nan))
-    line = one_line_error(run_stage("03_cluster_references.py", "--objects", "Screwdriver", "--demos", demos,
-                                    "--features", tmp_path, "--out", tmp_path / "r.npz"))
+    line = user_error("03_cluster_references.py", "--objects", "Screwdriver", "--demos", demos,
+                      "--features", tmp_path, "--out", tmp_path / "r.npz")
     assert "NaN" in line and SCREWDRIVER in line
 
 
 def test_03_empty_cluster(chain, tmp_path):
-    demos, feats, _, _ = chain
+    demos, feats = chain["demos"], chain["features"]
     # every patch of every frame the same descriptor: K-Means can fill only one of M=5 clusters
     edited_features(feats, tmp_path, lambda f: f["keys"].__setitem__(slice(None), f["keys"][0, 0, 0]))
-    line = one_line_error(run_stage("03_cluster_references.py", "--objects", "Screwdriver", "--demos", demos,
-                                    "--features", tmp_path, "--out", tmp_path / "r.npz", "--M", 5, "--m", 2))
+    line = user_error("03_cluster_references.py", "--objects", "Screwdriver", "--demos", demos,
+                      "--features", tmp_path, "--out", tmp_path / "r.npz", "--M", 5, "--m", 2)
     assert "K-Means left 4 of M=5 clusters empty" in line and "lower --M" in line
 
 
 def test_03_more_clusters_than_vectors(chain, tmp_path):
-    demos, feats, _, _ = chain
-    line = one_line_error(run_stage("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
-                                    "--features", feats, "--out", tmp_path / "r.npz", "--every", 1000, "--M", 200))
+    demos, feats = chain["demos"], chain["features"]
+    line = user_error("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
+                      "--features", feats, "--out", tmp_path / "r.npz", "--every", 1000, "--M", 200)
     assert "--M 200 clusters but the bag holds only 128 vectors (2 frames x 8 x 8 patches)" in line

@@ -4,24 +4,12 @@ The chain 01 -> 05 runs once at --preset tiny into a temporary folder (session f
 """
 import json
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import common as C
-from conftest import run_script as run
-
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
-
-
-def assert_user_error(r, *words):
-    assert r.returncode == 2, r.stderr[-2000:]
-    last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    for w in words:
-        assert w in last, last
+from conftest import one_line_error, run_script as run
 
 
 def test_bc_loss_goes_down(chain):
@@ -30,7 +18,8 @@ def test_bc_loss_goes_down(chain):
     log = [json.loads(l) for l in (chain["runs"] / "inter_dvk-mlp_s0" / "train_log.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in log] == list(range(1, 21))
     assert log[0]["loss"] / log[-1]["loss"] >= 10, (log[0]["loss"], log[-1]["loss"])
-    assert "success" in log[-1] and 0.0 <= log[-1]["success"] <= 1.0          # the rollout check ran
+    per = log[-1]["success_per_object"]                                          # the rollout check ran
+    assert set(per) == set(C.PRESETS["tiny"]["objects"]) and log[-1]["success"] == np.mean(list(per.values()))
 
 
 def test_policy_file_holds_what_evaluation_needs(chain):
@@ -70,9 +59,11 @@ def test_tiny_benchmark_outputs_and_json_matches_table(chain):
             assert cells[3] == f"{100 * ceiling[e['folder']]['rate']:.1f} (2 yaws)", cells
         else:
             assert cells[3] == "not measured"          # Mug A: the expert can grasp it, not swept here
+    assert rows["Kidcup"][3] == "n/a (no asset)"        # no GSO object exists for it
     train_avg = np.mean([np.mean([r["success"] for r in data["objects"][k]["seeds"]["0"]])
                          for k in data["objects"] if data["objects"][k]["role"] == "train"])
     assert re.search(rf"\| Train Avg\. \| \(2 objects\) \| {100 * train_avg:.1f} ± 0\.0 \|", table)
+    assert "| Out-Of-Distribution Avg. | (1 object) |" in table
     assert "Missing (not evaluated, not in the averages): Kidcup." in table
 
 
@@ -99,13 +90,13 @@ def test_expert_through_the_harness_reproduces_its_ceiling(tmp_path):
 
 def test_evaluating_before_training(tmp_path):
     r = run("05_evaluate.py", "--preset", "tiny", "--runs", tmp_path / "none", "--results", tmp_path, ok=False)
-    assert_user_error(r, "policy.pt not found", "04_train_bc.py")
+    one_line_error(r, "policy.pt not found", "04_train_bc.py")
 
 
 def test_unknown_test_object(chain, tmp_path):
     r = run("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path,
             "--objects", "Mug Zz", ok=False)
-    assert_user_error(r, "'Mug Zz'", "not found")
+    one_line_error(r, "'Mug Zz'", "not found")
 
 
 def test_policy_from_another_reference_set(chain, tmp_path):
@@ -114,7 +105,7 @@ def test_policy_from_another_reference_set(chain, tmp_path):
     np.savez(tmp_path / "other.npz", **refs)
     r = run("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path,
             "--references", tmp_path / "other.npz", ok=False)
-    assert_user_error(r, "another backbone / reference set")
+    one_line_error(r, "another backbone / reference set")
 
 
 def test_training_on_features_of_another_backbone(chain, tmp_path):
@@ -123,7 +114,7 @@ def test_training_on_features_of_another_backbone(chain, tmp_path):
     np.savez(tmp_path / "refs_s8.npz", **refs)
     r = run("04_train_bc.py", "--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
             "--references", tmp_path / "refs_s8.npz", "--runs", tmp_path, ok=False)
-    assert_user_error(r, "dinov2_vits14_imgfocus", "dino_vits8", "re-extract or re-cluster")
+    one_line_error(r, "dinov2_vits14_imgfocus", "dino_vits8", "re-extract or re-cluster")
 
 
 def test_intra_references_clustered_on_the_held_out_mug(chain, tmp_path):
@@ -132,4 +123,4 @@ def test_intra_references_clustered_on_the_held_out_mug(chain, tmp_path):
     r = run("04_train_bc.py", "--preset", "tiny", "--benchmark", "intra", "--fold", 3, "--demos", chain["demos"],
             "--features", chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path,
             ok=False)
-    assert_user_error(r, "clustered on the held-out Mug D", "03_cluster_references.py --benchmark intra --fold 3")
+    one_line_error(r, "clustered on the held-out Mug D", "03_cluster_references.py --benchmark intra --fold 3")
