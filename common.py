@@ -82,7 +82,7 @@ def ensure_writable_dir(path: Path) -> Path:
         probe = tempfile.NamedTemporaryFile(dir=path, prefix=".probe", delete=True)
         probe.close()
     except OSError as e:
-        raise DVKError(f"output directory {path} is not writable ({e.strerror}); pass another --out")
+        raise DVKError(f"output folder {path} is not writable ({e.strerror}); choose another output folder")
     return path
 
 
