@@ -135,8 +135,9 @@ def visual_state(name, folder, demo, args, refs, resize):
                          f"({made[2]}x{made[2]} grid) but {args.references} was clustered from {want[0]} at "
                          f"{want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
     if len(demo["actions"]) != len(feat["keys"]):
-        raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature "
-                         f"frames; rerun 02_extract_features.py --force")
+        redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
+        raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature frames; "
+                         f"rerun {redo}")
     return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
 
 
@@ -201,7 +202,7 @@ def main():
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
     if held_out:                    # the test mug's own frames chose the references: a leak
         raise C.DVKError(f"{args.references} was clustered on the held-out {held_out[0]}; run "
-                         f"03_cluster_references.py --benchmark intra --fold {args.fold}")
+                         f"{C.command('03_cluster_references.py', args.preset, benchmark='intra', fold=args.fold)}")
     M, m = (int(refs["M"]), int(refs["m"])) if "M" in refs else (C.M_CANDIDATES, len(refs["reference_features"]))
     method = C.method_id(args.encoder, args.head, M, m)
     name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"

@@ -105,12 +105,14 @@ def load_seed_policies(args, group, seeds):
         path = args.runs / f"{group['run']}_s{s}" / "policy.pt"
         bench = f"--benchmark intra --fold {group['fold']}" if "fold" in group else "--benchmark inter"
         enc, head, M, m = C.parse_method(group["run"].split("_", 1)[1])
-        train = f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} --head {head} --seed {s} --runs {args.runs}"
+        train = (f"python 04_train_bc.py --preset {args.preset} {bench} --encoder {enc} --head {head} --seed {s} "
+                 f"--runs {args.runs}")
+        how = train
         if M:                                        # an M/m ablation trains on its own references
             refs_mm = f"features/references_M{M}m{m}.npz"
-            train = (f"{C.command('03_cluster_references.py', args.preset, M=M, m=m, out=refs_mm)} && "
-                     f"{train} --references {refs_mm}")
-        model, meta = C.load_policy(path, train)
+            how = (f"{C.command('03_cluster_references.py', args.preset, M=M, m=m, out=refs_mm)} && "
+                   f"{train} --references {refs_mm}")
+        model, meta = C.load_policy(path, how)
         if args.references is not None and meta["encoder"] in C.VIT_STATES:
             refs = C.load_npz(args.references, C.command("03_cluster_references.py", args.preset, out=args.references),
                               require=("reference_features", "backbone"))
@@ -118,7 +120,8 @@ def load_seed_policies(args, group, seeds):
                     meta["backbone"], meta["references_digest"]):
                 raise C.DVKError(f"{path} was trained on another backbone / reference set ({meta['backbone']}, "
                                  f"{meta['references_digest']}) than {args.references} ({refs['backbone']}, "
-                                 f"{C.references_digest(refs['reference_features'])}); retrain it with 04_train_bc.py")
+                                 f"{C.references_digest(refs['reference_features'])}); retrain it: {train} "
+                                 f"--references {args.references}")
         out[s] = (model, meta)
     return out
 

@@ -718,7 +718,7 @@ def image_from_obs(obs: dict) -> np.ndarray:
 # The gripper cannot rotate under OSC_POSITION: its fingers always close along world y. So the
 # expert picks, per object yaw, a point on the handle where the solid between the fingers is thin
 # enough, the fingers' descent and closing corridors are free, and the palm clears the object
-# (DESIGN.md "Grasping with a fixed-yaw gripper"). It also picks how far to open the gripper: a
+# (README, "Stage 01"). It also picks how far to open the gripper: a
 # narrow opening lets one finger slip into a handle loop where a wide one would land on the mug.
 
 # Handle region per training object, in the object's recentred frame (m): sign of the handle's
@@ -731,7 +731,7 @@ GRASP_HANDLES = {
     "Chefmate_8_Frypan": (+1, 0.070),
     "Craftsman_Grip_Screwdriver_Phillips_Cushion": (+1, 0.020),
 }
-VOXEL_M = 0.0025                 # voxel side for the grasp search (DESIGN.md: 2.5 mm)
+VOXEL_M = 0.0025                 # voxel side for the grasp search (2.5 mm)
 # Panda gripper collision geometry relative to the eef site, measured from the MJCF meshes
 # (x along the pads' width, y the closing axis, z up); used to check a grasp before trying it.
 PAD_X, PAD_Z = (-0.0095, 0.0085), (-0.0055, 0.0125)   # finger pad window that squeezes the solid

@@ -10,7 +10,7 @@ import common as C
 ACROSS_YAWS = [0.0, 180.0]
 SWEEP_YAWS = np.arange(12) * 30.0          # every 30 deg of the 360 deg sweep
 # Floor of the 12-yaw sweep: a fixed-yaw gripper cannot take a closed handle loop that lies along
-# the closing axis (DESIGN.md); measured ceilings over 50 yaws are in the README.
+# the closing axis (README, "Stage 01"); measured ceilings over 50 yaws are in the README.
 SWEEP_FLOOR = 0.4
 
 

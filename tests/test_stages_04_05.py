@@ -123,4 +123,4 @@ def test_intra_references_clustered_on_the_held_out_mug(chain, tmp_path):
     r = run("04_train_bc.py", "--preset", "tiny", "--benchmark", "intra", "--fold", 3, "--demos", chain["demos"],
             "--features", chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path,
             ok=False)
-    one_line_error(r, "clustered on the held-out Mug D", "03_cluster_references.py --benchmark intra --fold 3")
+    one_line_error(r, "clustered on the held-out Mug D", "03_cluster_references.py --preset tiny --benchmark intra --fold 3")
