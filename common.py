@@ -131,9 +131,10 @@ def load_npz(path: Path, what_to_run: str, require: tuple = ()) -> dict:
     if not path.is_file():
         raise DVKError(f"{path} not found; run `{what_to_run}` first")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if not hasattr(data, "files"):
-                raise ValueError("a bare .npy array, not an .npz archive")
+        data = np.load(path, allow_pickle=False)
+        if not hasattr(data, "files"):                    # np.save's bare array under an .npz name
+            raise ValueError("an .npy array, not an .npz archive")
+        with data:
             out = {k: data[k] for k in data.files}        # reads every array: a cut file fails here
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
         why = "empty" if path.stat().st_size == 0 else f"truncated or not an .npz: {type(e).__name__}"
