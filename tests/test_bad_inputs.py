@@ -222,7 +222,8 @@ CASES = {
 
 
 def snapshot(t: Path) -> dict:
-    return {p: p.stat().st_mtime_ns for p in t.rglob("*") if p.is_file()}
+    """Every file and folder under t with its modification time (a new empty folder counts too)."""
+    return {p: p.stat().st_mtime_ns for p in t.rglob("*")}
 
 
 @pytest.mark.parametrize("case", list(CASES))

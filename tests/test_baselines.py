@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import common as C
-from conftest import ROOT, run_script as run
+from conftest import ROOT, one_line_error, run_script as run
 
 METHODS = [("dvk", "mlp"), ("cls", "mlp"), ("cls_gem", "mlp"), ("scratch", "mlp"), ("scratch", "rnn")]
 
@@ -171,8 +171,7 @@ def test_pretrained_encoder_without_weights_is_one_clear_line(chain, tmp_path, m
     monkeypatch.setenv("DVK_CACHE", str(tmp_path))
     r = run("04_train_bc.py", "--preset", "tiny", "--encoder", "vc1", "--demos", chain["demos"], "--features",
             chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path, ok=False)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert "vc1_vitb.pth" in r.stderr and "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth" in r.stderr
+    one_line_error(r, "vc1_vitb.pth", "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth")
 
 
 def test_method_ids_name_the_ablation():
@@ -187,4 +186,4 @@ def test_method_ids_name_the_ablation():
 def test_unknown_method_is_one_clear_line(tmp_path):
     r = run("05_evaluate.py", "--preset", "tiny", "--runs", tmp_path, "--results", tmp_path, "--methods", "scratch-mpl",
             ok=False)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "'scratch-mpl'" in r.stderr, r.stderr
+    one_line_error(r, "'scratch-mpl'")

@@ -63,9 +63,8 @@ def test_existing_features_are_skipped_unless_forced(chain):
 
 def test_fp32_agrees_with_bf16(chain, short_demos, tmp_path):
     feats = chain["features"]
-    r = run_script("02_extract_features.py", "--preset", "tiny", "--objects", "Screwdriver", "--dtype", "fp32",
-                  "--demos", short_demos, "--out", tmp_path)
-    assert r.returncode == 0, r.stderr[-2000:]
+    run_script("02_extract_features.py", "--preset", "tiny", "--objects", "Screwdriver", "--dtype", "fp32",
+               "--demos", short_demos, "--out", tmp_path)
     f32 = torch.from_numpy(C.load_npz(tmp_path / f"{SCREWDRIVER}.npz", "02")["keys"]).float()   # 16 x 8 x 8 x 384
     bf16 = torch.from_numpy(C.load_npz(feats / f"{SCREWDRIVER}.npz", "02")["keys"][:16]).float()
     assert float(torch.nn.functional.cosine_similarity(f32, bf16, dim=-1).min()) > 0.999
@@ -145,9 +144,8 @@ def test_03_features_missing(tiny_demos, tmp_path):
 def test_03_mixed_grids(chain, short_demos, tmp_path):
     demos, feats = chain["demos"], chain["features"]
     shutil.copy(feats / f"{C.folder_name('Mug D')}.npz", tmp_path)           # 8 x 8 grid (112 px)
-    r = run_script("02_extract_features.py", "--objects", "Screwdriver", "--demos", short_demos,
-                   "--out", tmp_path, "--image-size", 56)                   # 4 x 4 grid
-    assert r.returncode == 0, r.stderr[-2000:]
+    run_script("02_extract_features.py", "--objects", "Screwdriver", "--demos", short_demos,
+               "--out", tmp_path, "--image-size", 56)                       # 4 x 4 grid
     line = user_error("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
                       "--features", tmp_path, "--out", tmp_path / "r.npz")
     assert "4 x 4 grid, 56 px" in line and "8 x 8 grid, 112 px" in line and "same --backbone" in line

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import common as C
+from conftest import run_script, user_error
 
 OBJECT, CAMERA = "Mug D", 64          # small camera images: the test is about identity, not speed
 YAWS = [0.0, 100.0, 160.0, 250.0, 20.0]
@@ -112,7 +113,6 @@ def test_worker_errors_stay_with_their_env():
 
 def test_05_with_workers_gives_the_same_results(chain, tmp_path):
     """The tiny benchmark's evaluation again, envs in worker processes: every rollout the same."""
-    from conftest import run_script
     run_script("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path, "--workers")
     want = json.loads((chain["results"] / "inter_dvk-mlp.json").read_text())["objects"]
     got = json.loads((tmp_path / "inter_dvk-mlp.json").read_text())["objects"]
@@ -123,7 +123,5 @@ def test_05_with_workers_gives_the_same_results(chain, tmp_path):
 
 
 def test_pipeline_needs_workers(chain, tmp_path):
-    from conftest import run_script
-    r = run_script("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path,
-                   "--pipeline", ok=False)
-    assert r.returncode == 2 and r.stderr.strip() == "error: --pipeline alternates worker processes: add --workers"
+    line = user_error("05_evaluate.py", "--preset", "tiny", "--runs", chain["runs"], "--results", tmp_path, "--pipeline")
+    assert line == "error: --pipeline alternates worker processes: add --workers"
