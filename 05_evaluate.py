@@ -94,7 +94,7 @@ def locate(name: str) -> tuple[str, str | None]:
     try:
         return C.resolve_object(name, download=False).name, None
     except C.DVKError:
-        return name, ("no GSO folder identified" if C.PAPER_OBJECTS.get(name, "") is None
+        return name, ("no asset: no scanned object identified" if C.PAPER_OBJECTS.get(name, "") is None
                       else "not in DVK_ASSETS")
 
 
