@@ -2,7 +2,8 @@
 ONE line on stderr ('error: ...' naming what is wrong and what to run), exit status 2 (130 for
 Ctrl-C), no traceback, and nothing new or half-written in the case's output folders.
 
-The corpus (CASES, one subprocess each; most fail in ~2 s, before any model or simulator loads):
+The corpus (CASES: one subprocess each, run in parallel, one per core; most fail in ~2 s, before any
+model or simulator loads):
 truncated, empty and foreign .npz files, npz files of the wrong stage, wrong shapes, NaN, wrong
 dtypes, object names with spaces, letter case and non-ASCII letters, missing and unwritable
 folders, a policy.pt of another backbone, broken JSON outputs and interrupted runs. Valid inputs
@@ -13,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -226,14 +228,31 @@ def snapshot(t: Path) -> dict:
     return {p: p.stat().st_mtime_ns for p in t.rglob("*")}
 
 
+@pytest.fixture(scope="module")
+def outcomes(chain, tmp_path_factory) -> dict:
+    """{case: (CompletedProcess, files before, files after)}. The inputs are built one by one, the
+    subprocesses run one per core at a time (each mostly waits on its imports), then each case's
+    folder is listed again."""
+    runs = {}
+    for name, (build, _) in CASES.items():
+        t = tmp_path_factory.mktemp("case")
+        script, args, env = build(t, chain)
+        runs[name] = (t, script, args, env, snapshot(t))
+
+    def run(name):
+        _, script, args, env, _ = runs[name]
+        return run_script(script, *args, ok=False, env=env, timeout=300)
+
+    with ThreadPoolExecutor(max(2, os.cpu_count() or 1)) as pool:
+        done = dict(zip(runs, pool.map(run, runs)))
+    return {name: (done[name], before, snapshot(t)) for name, (t, _, _, _, before) in runs.items()}
+
+
 @pytest.mark.parametrize("case", list(CASES))
-def test_bad_input_is_one_line(case, chain, tmp_path):
-    build, words = CASES[case]
-    script, args, env = build(tmp_path, chain)
-    before = snapshot(tmp_path)
-    line = one_line_error(run_script(script, *args, ok=False, env=env, timeout=300), *words)
-    assert "Traceback" not in line
-    assert snapshot(tmp_path) == before, "the failed run wrote or changed files"     # nothing half-written
+def test_bad_input_is_one_line(case, outcomes):
+    r, before, after = outcomes[case]
+    one_line_error(r, *CASES[case][1])
+    assert after == before, "the failed run wrote or changed files"          # nothing half-written
 
 
 def test_leftover_temp_file_of_an_interrupted_write_is_not_an_output(chain, tmp_path):
