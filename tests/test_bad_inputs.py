@@ -258,7 +258,7 @@ def test_bad_input_is_one_line(case, outcomes):
 def test_leftover_temp_file_of_an_interrupted_write_is_not_an_output(chain, tmp_path):
     """A killed writer leaves at most .<name>.<random>.npz.tmp beside the target (write_atomic):
     the next stage must not take it for the output."""
-    cut(DEMO(chain), tmp_path / "d" / f".{MUG}.abc123.npz.tmp", 10 ** 9)
+    copied(DEMO(chain), tmp_path / "d" / f".{MUG}.abc123.npz.tmp")
     script, args, _ = s02(tmp_path, chain, demos=tmp_path / "d")
     one_line_error(run_script(script, *args, ok=False), f"{MUG}.npz not found")
 
