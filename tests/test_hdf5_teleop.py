@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import common as C
-from conftest import run_script
+from conftest import one_line_error, run_script
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [C.folder_name(n) for n in C.PRESETS["tiny"]["objects"]]
@@ -98,13 +98,6 @@ def test_reads_with_robomimics_sequence_dataset(exported):
         np.testing.assert_array_equal(item["obs"][image], demo["images"][s + 3:s + 13])
         np.testing.assert_array_equal(item["obs"]["robot0_eef_quat"], demo["proprio"][s + 3:s + 13, 3:7])
         np.testing.assert_array_equal(item["actions"], demo["actions"][s + 3:s + 13])
-
-
-def one_line_error(r) -> str:
-    assert r.returncode == 2, r.stderr[-2000:]
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
-    return lines[0]
 
 
 def _copy(src: Path, dst: Path, edit) -> Path:
