@@ -894,6 +894,13 @@ def _fused_ok(x) -> bool:
     return _MKLDNN_LINEAR and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16)
 
 
+def linear(x, w, b):
+    """x @ w.T + b (oneDNN's linear: on this CPU ~1.7x faster than F.linear's bf16 addmm at the qkv shape)."""
+    if _fused_ok(x):
+        return torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+    return F.linear(x, w, b)
+
+
 def linear_gelu(x, w, b):
     """gelu(x @ w.T + b), exact (erf) GELU; x: M x K, w: N x K -> M x N."""
     if _fused_ok(x):
@@ -906,6 +913,22 @@ def linear_add(x, w, b, residual):
     if _fused_ok(x):
         return torch.ops.mkldnn._linear_pointwise.binary(x, residual, w, b, "add")
     return torch.addmm(residual + b, x, w.t())
+
+
+# oneDNN's bf16 kernel for the K = 1536 linear (fc2) accumulates in another order for 33..383 rows
+# than for <= 32 or >= 384 rows (tests/bench_vision.py --invariance scans M), so a frame's fc2
+# output would depend on how many frames share the call. Calls in that range are zero-padded to 384
+# rows: a batch of 1 at 224 px (257 rows) pays 1.5x for its fc2, every larger batch nothing.
+FC2_MIN_ROWS, FC2_SMALL_ROWS = 384, 32
+
+
+def linear_add_rows(x, w, b, residual):
+    """linear_add with the row count kept out of (FC2_SMALL_ROWS, FC2_MIN_ROWS): batch-invariant."""
+    M = x.shape[0]
+    if not FC2_SMALL_ROWS < M < FC2_MIN_ROWS:
+        return linear_add(x, w, b, residual)
+    pad = FC2_MIN_ROWS - M
+    return linear_add(F.pad(x, (0, 0, 0, pad)), w, b, F.pad(residual, (0, 0, 0, pad)))[:M]
 
 
 # --- the ViT-S (one class for DINO ViT-S/8 and DINOv2 ViT-S/14) ---------------------------------
@@ -1110,8 +1133,8 @@ class ViT(nn.Module):
         """Inference forward: fused linears (linear_gelu, linear_add), layer-scale folded, SDPA on
         strided views of the qkv output (no q/k/v copies), the [CLS] attention row of the last block
         in float32 from its q and k, and with tokens=False no last-block output at all. The 1536-wide
-        fc2 runs one frame at a time: oneDNN's kernel for that shape changes with the row count, so
-        a batch-wide call would make a frame's features depend on its batch (tests/test_vision.py)."""
+        fc2 keeps its row count out of the range where oneDNN's kernel changes (linear_add_rows), so a
+        frame's features do not depend on its batch (tests/test_vision.py)."""
         W = self.fused_weights()
         C, H = self.pos_embed.shape[-1], self.blocks[0].attn.n_head
         d, eps = C // H, self.norm.eps
@@ -1121,18 +1144,17 @@ class ViT(nn.Module):
         for i, (n1w, n1b, wqkv, bqkv, wp, bp, n2w, n2b, w1, b1, w2, b2) in enumerate(W):
             h = F.layer_norm(x, (C,), n1w, n1b, eps)                 # B*T x C
             if i == len(W) - 1 and not tokens:                       # keys + [CLS] attention row only
-                keys = F.linear(h, wqkv[C:2 * C], bqkv[C:2 * C]).view(B, T, C)          # B x T x C
-                q0 = F.linear(h.view(B, T, C)[:, 0], wqkv[:C], bqkv[:C])               # B x C
-                return ViTFeatures(keys[:, 1:], self._saliency(self._cls_attention(q0, keys, H), heads),
-                                   None, None)
-            qkv = F.linear(h, wqkv, bqkv).view(B, T, 3, H, d)        # B x T x 3 x H x d
+                qk = linear(h, wqkv[:2 * C], bqkv[:2 * C]).view(B, T, 2, C)   # all rows: a [CLS]-only
+                keys = qk[:, :, 1]                                             # q would vary with B
+                att0 = self._cls_attention(qk[:, 0, 0], keys, H)               # B x H x T
+                return ViTFeatures(keys[:, 1:], self._saliency(att0, heads), None, None)
+            qkv = linear(h, wqkv, bqkv).view(B, T, 3, H, d)          # B x T x 3 x H x d
             q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)           # each B x H x T x d (views)
             y = F.scaled_dot_product_attention(q, k, v)              # B x H x T x d
             y = y.transpose(1, 2).reshape(B * T, C)                  # B*T x C
             x = linear_add(y, wp, bp, x)                             # x + ls1 * proj(y)
             h = linear_gelu(F.layer_norm(x, (C,), n2w, n2b, eps), w1, b1)   # B*T x 4C
-            x = torch.cat([linear_add(h[j * T:(j + 1) * T], w2, b2, x[j * T:(j + 1) * T])
-                           for j in range(B)])                       # x + ls2 * fc2(h), per frame
+            x = linear_add_rows(h, w2, b2, x)                         # x + ls2 * fc2(h)
         keys = qkv[:, :, 1].reshape(B, T, C)                          # B x T x C (heads concat.)
         att0 = self._cls_attention(qkv[:, 0, 0].reshape(B, C), keys, H)
         x = F.layer_norm(x, (C,), self.norm.weight, self.norm.bias, eps).view(B, T, C)
@@ -1141,10 +1163,10 @@ class ViT(nn.Module):
     @staticmethod
     def _cls_attention(q0, keys, H):
         """softmax(q0 k.T / sqrt(d)) per head in float32: q0 B x C, keys B x T x C -> B x H x T."""
-        B, T, C = keys.shape
-        q0 = q0.float().view(B, H, 1, C // H)
-        k = keys.float().view(B, T, H, C // H).transpose(1, 2)      # B x H x T x d
-        return ((q0 @ k.transpose(-2, -1)).squeeze(2) * (1.0 / math.sqrt(C // H))).softmax(-1)
+        B, T, C = keys.shape                                         # (a product and a sum, not a
+        k = keys.float().view(B, T, H, C // H)                       #  batched matmul: float32 GEMM
+        s = (k * q0.float().view(B, 1, H, C // H)).sum(-1)           #  kernels vary with the batch)
+        return (s.transpose(1, 2) * (1.0 / math.sqrt(C // H))).softmax(-1)   # B x H x T
 
     def forward(self, x):
         return self.forward_features(x).cls                # B x 384
@@ -1578,7 +1600,9 @@ def keypoints_from_keys(keys, reference_features, chunk: int = 256):
     out = torch.empty(T, F_.shape[0], 2)
     for i in range(0, T, chunk):
         h = F.normalize(keys[i:i + chunk].float(), dim=-1)                 # t x P x D
-        idx = torch.einsum("tpd,md->tmp", h, F_).argmax(-1)                # t x m
+        # one P x D @ D x m product per frame: the same GEMM shape whatever the batch, so a frame's
+        # keypoints do not depend on the frames beside it (near-ties would flip with the kernel)
+        idx = torch.stack([(f @ F_.T).argmax(0) for f in h])              # t x m
         out[i:i + chunk] = patch_coords(idx, N)
     return out
 
