@@ -213,7 +213,7 @@ def main():
     print(f"{C.method_label(method)}: {len(X)} frames ({len(starts) - 1} episodes) of {', '.join(names)}; "
           f"visual input {tuple(X.shape[1:])}, policy input {model.in_dim}, "
           f"{sum(p.numel() for p in model.parameters() if p.requires_grad):,} trainable weights, camera {camera_size} px")
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg["lr"])
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg["lr"], fused=True)  # one kernel per step
     meta = dict(method=method, encoder=args.encoder, head=args.head,
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,

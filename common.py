@@ -1331,6 +1331,7 @@ def load_vit(backbone: str = "dinov2_vits14_imgfocus", weights: str | None = Non
             raise DVKError(f"{source} does not fit backbone {backbone} ({msg}); pass the right "
                            f"file with --weights") from None
     model = model.to(dtype).eval().requires_grad_(False)
+    model.fused_weights()                # layer-scale folded into the inference weights, once
     info = dict(backbone=backbone, patch_size=model.patch_size, image_size=image_size,
                 mean=IMAGENET_MEAN, std=IMAGENET_STD, pos_grid=model.pos_grid, source=source)
     return model, info
@@ -1713,6 +1714,33 @@ class ViTStateEncoder:
 
 # --- ResNet trunk in torchvision's key layout -------------------------------------------------
 
+SMALL_CONV_POSITIONS = 9   # output maps of <= 3 x 3 (layer4 at the 76 px crop) run as one GEMM
+
+
+def conv_as_gemm(x, weight, stride: int, padding: int):
+    """F.conv2d (no bias) as ONE matrix product over NHWC patches: B x C x H x W -> B x O x Ho x Wo
+    (a channels_last view). On maps of a few pixels oneDNN's convolution, and even more its
+    backward, runs at a fraction of the matmul rate (ResNet-18's layer4 at 3 x 3: ~2x faster here,
+    tests/bench_vision.py --train)."""
+    B, C, H, W = x.shape
+    O, _, kh, kw = weight.shape
+    Ho, Wo = (H + 2 * padding - kh) // stride + 1, (W + 2 * padding - kw) // stride + 1
+    xh = F.pad(x.permute(0, 2, 3, 1), (0, 0, padding, padding, padding, padding))   # B x H+2p x W+2p x C
+    cols = torch.cat([xh[:, i:i + stride * (Ho - 1) + 1:stride, j:j + stride * (Wo - 1) + 1:stride]
+                      for i in range(kh) for j in range(kw)], dim=-1)    # B x Ho x Wo x kh*kw*C
+    w = weight.permute(0, 2, 3, 1).reshape(O, kh * kw * C)             # O x kh*kw*C, same order
+    y = cols.reshape(B * Ho * Wo, -1) @ w.t()                          # B*Ho*Wo x O
+    return y.view(B, Ho, Wo, O).permute(0, 3, 1, 2)                    # B x O x Ho x Wo
+
+
+def conv2d(conv: nn.Conv2d, x):
+    """conv(x), by conv_as_gemm where the output map is small (bias-free convs, as ResNet's)."""
+    s, p, (kh, kw) = conv.stride[0], conv.padding[0], conv.kernel_size
+    Ho, Wo = (x.shape[-2] + 2 * p - kh) // s + 1, (x.shape[-1] + 2 * p - kw) // s + 1
+    if conv.bias is None and Ho * Wo <= SMALL_CONV_POSITIONS:
+        return conv_as_gemm(x, conv.weight, s, p)
+    return conv(x)
+
 class ResBlock(nn.Module):
     """torchvision's BasicBlock (two 3x3) or Bottleneck (1x1, 3x3, 1x1 x4; stride on the 3x3, "v1.5")."""
 
@@ -1734,10 +1762,10 @@ class ResBlock(nn.Module):
     def forward(self, x):                                   # B x c_in x H x W
         y = x
         for i in range(1, self.n_conv + 1):
-            y = getattr(self, f"bn{i}")(getattr(self, f"conv{i}")(y))
+            y = getattr(self, f"bn{i}")(conv2d(getattr(self, f"conv{i}"), y))
             if i < self.n_conv:
                 y = F.relu(y)
-        skip = x if self.downsample is None else self.downsample(x)
+        skip = x if self.downsample is None else self.downsample[1](conv2d(self.downsample[0], x))
         return F.relu(y + skip)                             # B x c_out x H/stride x W/stride
 
 
@@ -1939,6 +1967,8 @@ class ImageEncoder(nn.Module):
         self.register_buffer("std", torch.tensor(info["std"]).view(1, 3, 1, 1))
         self.is_vit = isinstance(self.trunk, ViT)
         self.resize, self.crop = self.RESIZE[kind], None if self.is_vit else 76
+        if not self.is_vit:                          # NHWC: what oneDNN's convolutions (and their
+            self.trunk.to(memory_format=torch.channels_last)   # backward) run without reorders
         if self.is_vit:
             self.pool, self.out_dim = nn.Identity(), self.trunk.cls_token.shape[-1]    # [CLS]: 768
         else:
@@ -1949,16 +1979,20 @@ class ImageEncoder(nn.Module):
         return self.kind != "scratch"
 
     def forward(self, images_uint8):                 # B x 84 x 84 x 3 uint8 (B x 224 x 224 x 3 for ViTs)
-        x = images_uint8.permute(0, 3, 1, 2).float() / 255                     # B x 3 x S x S
-        if self.crop:
-            S, c = x.shape[-1], self.crop
+        x = images_uint8
+        if self.crop:                                # cropped in uint8, one indexing op for the batch
+            S, c = x.shape[1], self.crop
             if self.training:                        # an independent random crop per image
                 off = torch.randint(0, S - c + 1, (len(x), 2))
-                x = torch.stack([xi[:, i:i + c, j:j + c] for xi, (i, j) in zip(x, off.tolist())])
+                rows = (off[:, 0:1] + torch.arange(c))[:, :, None]                  # B x c x 1
+                cols = (off[:, 1:2] + torch.arange(c))[:, None, :]                  # B x 1 x c
+                x = x[torch.arange(len(x))[:, None, None], rows, cols]              # B x c x c x 3
             else:
                 o = (S - c) // 2
-                x = x[:, :, o:o + c, o:o + c]                                  # B x 3 x 76 x 76
-        x = (x - self.mean) / self.std
+                x = x[:, o:o + c, o:o + c]                                          # B x 76 x 76 x 3
+        # (x / 255 - mean) / std in one op; permute(0, 3, 1, 2) of B x S x S x 3 is a channels_last view
+        scale, shift = 1.0 / (255.0 * self.std), -self.mean / self.std           # 1 x 3 x 1 x 1
+        x = torch.addcmul(shift, x.permute(0, 3, 1, 2).float(), scale)            # B x 3 x S x S
         # bf16 autocast (weights and gradients stay fp32): ResNet-18 forward + backward on a batch of
         # 32 runs ~1.8x faster on this CPU (tests/bench_vision.py --train)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=_fast_matmul_dtype() == torch.bfloat16):

@@ -302,3 +302,35 @@ def test_wrong_shape_and_wrong_nesting_are_rejected(encoders, tmp_path):
     with pytest.raises(DVKError, match="cannot read"):
         (tmp_path / "c.pth").write_bytes(b"not a torch file")
         P.load_pretrained("mvp", str(tmp_path / "c.pth"))
+
+
+# --- the training-speed path of the image encoders ---------------------------------------------
+
+def test_conv_as_gemm_equals_conv2d_forward_and_backward():
+    g = torch.Generator().manual_seed(0)
+    for (c_in, c_out, k, stride, size) in ((16, 8, 3, 2, 5), (16, 8, 3, 1, 3), (16, 8, 1, 2, 5), (4, 6, 7, 2, 4)):
+        conv = torch.nn.Conv2d(c_in, c_out, k, stride, padding=k // 2, bias=False)
+        x = torch.randn(3, c_in, size, size + 1, generator=g, requires_grad=True)
+        a, b = P.conv_as_gemm(x, conv.weight, stride, k // 2), conv(x)
+        assert a.shape == b.shape and torch.allclose(a, b, atol=1e-5)
+        ga = torch.autograd.grad(a.square().sum(), (x, conv.weight))
+        gb = torch.autograd.grad(b.square().sum(), (x, conv.weight))
+        assert all(torch.allclose(u, v, atol=1e-4) for u, v in zip(ga, gb))
+
+
+def test_image_encoder_crops_each_image_and_normalises_as_written():
+    """The batched uint8 crop + one-op normalisation = robomimic's crop per image of (x/255 - mean)/std."""
+    images = torch.randint(0, 256, (5, 84, 84, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    enc = P.ImageEncoder("scratch").train()
+    torch.manual_seed(3)
+    off = torch.randint(0, 84 - 76 + 1, (5, 2))                       # the draw forward() makes
+    x = images.permute(0, 3, 1, 2).float() / 255
+    want = torch.stack([xi[:, i:i + 76, j:j + 76] for xi, (i, j) in zip(x, off.tolist())])
+    want = (want - enc.mean) / enc.std
+    seen = {}
+    hook = enc.trunk.conv1.register_forward_pre_hook(lambda m, inp: seen.setdefault("x", inp[0].detach()))
+    torch.manual_seed(3)
+    enc(images)
+    hook.remove()
+    assert torch.allclose(seen["x"], want, atol=1e-5)
+    assert seen["x"].is_contiguous(memory_format=torch.channels_last)
