@@ -118,9 +118,9 @@ def bench_vit(batch, sizes, repeats, baseline, timm_path, compile_, frames_npz):
             name, x = str(dt).split(".")[1], x32.to(dt)
             fns = {"ours": lambda: models[dt].forward_features(x),
                    "ours keys-only": lambda: models[dt].forward_features(x, tokens=False)}
-            if compile_ and dt == torch.bfloat16:
-                oc = torch.compile(models[dt].fast_features)
-                fns["ours compiled"] = lambda: oc(x)
+            if compile_ and dt == torch.bfloat16:   # (inductor cannot lower fast_features' explicit
+                oc = torch.compile(models[dt].reference_features)   # oneDNN ops: it gets the modules)
+                fns["ours modules compiled"] = lambda: oc(x)
             if base:
                 fns["baseline"] = lambda: base[dt].forward_features(x)
             if timm and dt == torch.bfloat16:
@@ -132,6 +132,12 @@ def bench_vit(batch, sizes, repeats, baseline, timm_path, compile_, frames_npz):
             if dt == torch.bfloat16:
                 bench_attention(batch, T, repeats)
             rates = roofline(batch, T, dt, repeats)
+            for k in [k for k in fns if "compiled" in k]:
+                try:
+                    fns[k]()                                 # compiles (minutes)
+                except Exception as e:  # noqa: BLE001
+                    print(f"  {k}: failed ({type(e).__name__}: {str(e).splitlines()[0][:100]})")
+                    del fns[k]
             best = best_of(fns, repeats)
             print(f"{size} px ({T} tokens), batch {batch}, {name}, {torch.get_num_threads()} thread(s): "
                   f"{(lin + att) / 1e9:.1f} GFLOP/frame; linears " +
