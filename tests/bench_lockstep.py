@@ -5,6 +5,7 @@
     workers   E envs in lockstep, each in a worker process (05 --workers): they step in parallel
     pipeline  workers, two halves alternating (05 --workers --pipeline): one half's ViT call
               overlaps the other half's physics and rendering
+    envs      workers in lockstep with a policy that holds still (no ViT): the env-only bound
 
 and the ViT-only bound (steps/s if the envs cost nothing, from the encoder's own time). The policy
 is the DVK policy with the real ViT, random references and an untrained MLP (tests/test_workers.py
@@ -26,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 if "DVK_ASSETS" not in os.environ and (ROOT.parent / "shared" / "gso").is_dir():
     os.environ["DVK_ASSETS"] = str(ROOT.parent / "shared" / "gso")
-MODES = ("one", "inproc", "workers", "pipeline")
+MODES = ("one", "inproc", "workers", "pipeline", "envs")
 
 
 def parse_args():
@@ -36,7 +37,8 @@ def parse_args():
     p.add_argument("--envs", type=int, default=8, help="E: envs in lockstep (inproc, workers, pipeline)")
     p.add_argument("--horizon", type=int, default=40, help="steps per rollout")
     p.add_argument("--vit-sizes", type=int, nargs="+", default=[224, 112], help="ViT input sizes (multiples of 14)")
-    p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="which harnesses to time")
+    p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES[:4]), help="which harnesses to time "
+                   "(envs: the env-only bound, workers stepping without the ViT)")
     p.add_argument("--repeats", type=int, default=2, help="measurements per mode (interleaved); medians reported")
     p.add_argument("--nice", type=int, default=10, help="niceness of the env workers (common.WORKER_NICE: the ViT "
                    "keeps its core)")
@@ -50,7 +52,7 @@ def main():
     import torch
 
     import common as C
-    from test_workers import dvk_policy
+    from test_workers import StandStill, dvk_policy
 
     torch.set_num_threads(a.threads)
     C.seed_everything(0)
@@ -72,11 +74,14 @@ def main():
                 for mode in a.modes:
                     envs = local[:1] if mode == "one" else local if mode == "inproc" else workers
                     s0, t = enc.seconds, time.perf_counter()
-                    rs = C.run_lockstep(envs, policy, yaws, a.horizon, pipeline=mode == "pipeline")
+                    rs = C.run_lockstep(envs, StandStill() if mode == "envs" else policy, yaws, a.horizon,
+                                        pipeline=mode == "pipeline")
                     wall, steps = time.perf_counter() - t, sum(r.steps for r in rs)
                     assert not any(r.error for r in rs), [r.error for r in rs]
+                    vit_s = enc.seconds - s0                      # 0 for the envs-only mode
                     runs.append(dict(vit_size=vit, mode=mode, steps_per_s=steps / wall,
-                                     vit_only_steps_per_s=steps / (enc.seconds - s0), load1=os.getloadavg()[0]))
+                                     vit_only_steps_per_s=steps / vit_s if vit_s else float("inf"),
+                                     load1=os.getloadavg()[0]))
                     print(f"  vit {vit} [{rep}] {mode:8s}: {steps} steps in {wall:6.1f} s = {steps / wall:5.2f} steps/s "
                           f"(ViT alone {runs[-1]['vit_only_steps_per_s']:.1f})", flush=True)
     for e in local:
