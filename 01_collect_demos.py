@@ -15,6 +15,7 @@ Writes demos/<folder>.npz:
     images        uint8   T x H x W x 3   camera frames, upright
     proprio       float32 T x 9           eef pos (3), eef quat (4), gripper qpos (2)
     actions       float32 T x 4           OSC_POSITION (dx, dy, dz, grip) in [-1, 1]
+    object_pose   float32 T x 7           object world pos xyz + quat wxyz (privileged: state-mlp only)
     episode_starts int64  E + 1           frame offsets: episode e is [starts[e], starts[e+1])
     yaw, xy, grasp_point, grasp_level     per episode: placement and the expert's grasp
     seed, image_size, camera, object, control_hz
@@ -42,42 +43,49 @@ def parse_args():
     p.add_argument("--out", type=Path, default=Path("demos"), help="output folder for <object>.npz")
     p.add_argument("--seed", type=int, default=0, help="seed of yaws, placements and expert noise")
     p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists")
+    p.add_argument("--dart", type=float, default=0.0, help="DART: std of Gaussian noise added to the executed "
+                   "dx, dy, dz while the grip is not closing (action units; 0.1 = 5 mm per step); the recorded label stays the "
+                   "expert's clean action")
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
     p.add_argument("--results", type=Path, default=Path("results"), help="where --ceiling writes its JSON")
     return p.parse_args()
 
 
-def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar):
+def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz."""
     rng = np.random.default_rng(seed)
     env = C.make_env(name, image_size=image_size, render=True, seed=seed)
     expert = C.ScriptedExpert(env, rng, noise=True, tries=3)
-    images, proprio, actions, starts = [], [], [], [0]
+    env.action_noise = dart                                      # DART: the executed actions are perturbed
+    images, proprio, actions, poses, starts = [], [], [], [], [0]
     episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": []}
     attempts, render_s, t0 = 0, 0.0, time.time()
     while len(starts) - 1 < n_demos and attempts < max_attempts:
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
         xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
-        ep_img, ep_pro, ep_act = [], [], []
+        env.noise_seed = seed * 7919 + attempts                  # DART noise of this attempt (and its replay)
+        ep_img, ep_pro, ep_act, ep_pose = [], [], [], []
 
         def record(obs, action):
             ep_img.append(C.image_from_obs(obs))
             ep_pro.append(C.proprio_from_obs(obs))
             ep_act.append(action)
+            ep_pose.append(np.concatenate(env.object_pose()).astype(np.float32))   # xyz + quat wxyz
 
         plan, recorded = expert.plan(yaw, xy, live=record)        # first try live, then rehearsals
         if plan is None:
             continue
         if not recorded:                                         # a rehearsal lifted it: replay on camera
-            for frames in (ep_img, ep_pro, ep_act):
+            for frames in (ep_img, ep_pro, ep_act, ep_pose):
                 frames.clear()
             if not expert.run(env.reset(), plan, live=record):
                 continue
         images += ep_img
         proprio += ep_pro
         actions += ep_act
+        poses += ep_pose
         starts.append(len(images))
         for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level)):
             episodes[k].append(v)
@@ -91,11 +99,11 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         raise C.DVKError(f"the expert lifted {name!r} in none of {attempts} attempts; nothing was written")
     arrays = dict(
         images=np.stack(images).astype(np.uint8), proprio=np.stack(proprio), actions=np.stack(actions),
-        episode_starts=np.asarray(starts, dtype=np.int64),
+        object_pose=np.stack(poses), episode_starts=np.asarray(starts, dtype=np.int64),
         yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
         seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
-        control_hz=np.int64(C.CONTROL_HZ), camera=np.str_(json.dumps(C.camera_spec())))
+        control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), camera=np.str_(json.dumps(C.camera_spec())))
     return arrays, stats
 
 
@@ -165,7 +173,7 @@ def main():
             continue
         with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
             arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
-                                           args.seed + 1000 * i, bar)
+                                           args.seed + 1000 * i, bar, args.dart)
         C.save_npz_atomic(path, **arrays)
         contact_sheet(arrays, out / f"{folder}_contact.png")
         summary.append((C.display_name(folder), stats))

@@ -56,7 +56,7 @@ import common as C
 TRAIN = {  # paper Sec. V "Evaluation" (600 epochs, roll out every 20) and robomimic's BC defaults
     "paper": dict(epochs=600, steps=500, batch=16, lr=1e-4, hidden=(1024, 1024), eval_every=20, eval_rollouts=10,
                   horizon=C.HORIZON),
-    "cpu": dict(epochs=100, steps=100, batch=64, lr=1e-3, hidden=(1024, 1024), eval_every=20, eval_rollouts=3,
+    "cpu": dict(epochs=100, steps=100, batch=64, lr=1e-3, hidden=(1024, 1024), eval_every=20, eval_rollouts=10,
                 horizon=C.HORIZON),
     "tiny": dict(epochs=20, steps=25, batch=64, lr=1e-3, hidden=(256, 256), eval_every=20, eval_rollouts=1,
                  horizon=30),
@@ -86,6 +86,10 @@ def parse_args():
     p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), "
                    "cls / cls_gem (Table III), scratch (ResNet-18 + spatial softmax), sl/dino/r3m/mvp/vc1/soup (pretrained)")
     p.add_argument("--head", choices=list(C.HEADS), default="mlp", help="policy head: mlp (eq. 3) or rnn (LSTM + GMM)")
+    p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
+                   "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
+    p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
+                   "temporally ensembled in the loop); 1 = one action (the paper's)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
@@ -114,10 +118,15 @@ def load_references(path: Path) -> dict:
     return refs
 
 
-def visual_state(name, folder, demo, args, refs, resize):
+def visual_state(name, folder, demo, args, refs, resize, train_folders):
     """The visual part of the dataset for one object: the frozen-ViT state from stage 02's saved
-    features (dvk: K(I), cls, cls_gem; never the ViT again), or the demo images resized for an
-    image encoder (T x 84 x 84 x 3 uint8)."""
+    features (dvk: K(I), cls, cls_gem; never the ViT again), the demo images resized for an
+    image encoder (T x 84 x 84 x 3 uint8), or state-mlp's object pose state (T x (4 + n_train))."""
+    if args.encoder in C.PRIVILEGED_STATES:
+        if "object_pose" not in demo:
+            raise C.DVKError(f"{args.demos / folder}.npz has no per-frame object_pose (collected before state-mlp "
+                             f"existed); recollect it: python 01_collect_demos.py --objects \"{name}\" --force")
+        return C.object_state(demo["object_pose"], folder, train_folders)          # T x (4 + n)
     if resize:
         return C.resize_images(demo["images"], resize)                           # T x S x S x 3
     feat = C.load_npz(args.features / f"{folder}.npz", f'python 02_extract_features.py --objects "{name}"')
@@ -130,6 +139,7 @@ def visual_state(name, folder, demo, args, refs, resize):
     if len(demo["actions"]) != len(feat["keys"]):
         raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature "
                          f"frames; rerun 02_extract_features.py --force")
+    args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
     return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
 
 
@@ -140,7 +150,7 @@ def build_dataset(names, args, refs, resize):
     for name in names:
         folder = C.folder_name(name)
         demo = C.load_npz(args.demos / f"{folder}.npz", f'python 01_collect_demos.py --objects "{name}"')
-        obs.append(visual_state(name, folder, demo, args, refs, resize))
+        obs.append(visual_state(name, folder, demo, args, refs, resize, [C.folder_name(n) for n in names]))
         proprio.append(torch.as_tensor(demo["proprio"], dtype=torch.float32))   # T x 9
         actions.append(torch.as_tensor(demo["actions"], dtype=torch.float32))   # T x 4
         starts += [starts[-1] + int(t) for t in demo["episode_starts"][1:]]
@@ -163,17 +173,62 @@ def minibatch_index(starts, batch, seq_len, gen) -> torch.Tensor:
     return pick[:, None] + torch.arange(seq_len)                                  # B x L
 
 
+def check_yaws(n: int, seed: int) -> list[float]:
+    """The rollout check's n fixed yaws per object: evenly over 360 deg, shifted by half a step
+    (+ 7 deg per seed) so that they never coincide with 05's evaluation yaws 0, 360/n, ..."""
+    return [(y + 180.0 / n + 7.0 * seed) % 360 for y in C.even_yaws(n)]
+
+
+def chunk_targets(Y, starts, K: int) -> torch.Tensor:
+    """T x 4 actions -> T x K x 4: each frame's next K actions inside its episode (the last one
+    repeated past the episode's end)."""
+    if K == 1:
+        return Y
+    idx = torch.arange(len(Y))[:, None] + torch.arange(K)                          # T x K
+    ends = torch.as_tensor(np.repeat(starts[1:], np.diff(starts)) - 1)            # T: last frame of its episode
+    return Y[torch.minimum(idx, ends[:, None])]
+
+
 def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
-    """Success rate of the current weights in the training environments (yaws evenly over 360 deg,
-    shifted by the seed so checks and the final evaluation do not share yaws)."""
+    """Lifts of the current weights in the training environments at check_yaws:
+    (mean success, {object: success}, {object: [k, n]})."""
     model.eval()
-    policy, results = C.make_live_policy(model, meta, vit_cache), {}
+    policy, rates, counts = C.make_live_policy(model, meta, vit_cache), {}, {}
     for name, envs in envs_by_object.items():
-        yaws = [(y + 7.0 * seed) % 360 for y in C.even_yaws(cfg["eval_rollouts"])]
-        rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"])
-        results[name] = float(np.mean([r.success for r in rs]))
+        rs = C.run_lockstep(envs, policy, check_yaws(cfg["eval_rollouts"], seed), cfg["horizon"])
+        counts[name] = [int(sum(r.success for r in rs)), len(rs)]
+        rates[name] = counts[name][0] / len(rs)
     model.train()
-    return float(np.mean(list(results.values()))), results
+    return float(np.mean(list(rates.values()))), rates, counts
+
+
+def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
+    """checks.json (per check: epoch, lifts k/n per object, Wilson interval) and checks.png
+    (success vs epoch per training object, 95% intervals, the kept epoch marked)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    checks = [dict(epoch=e["epoch"], loss=e["loss"], lifts=e["lifts"],
+                   interval={o: C.wilson(*kn) for o, kn in e["lifts"].items()}) for e in log if "lifts" in e]
+    C.save_json_atomic(run_dir / "checks.json", dict(kept_epoch=kept, checks=checks))
+    if not checks:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for j, obj in enumerate(checks[0]["lifts"]):
+        ep = np.array([c["epoch"] for c in checks], float) + (j - 1) * 0.6      # small offsets: bars stay apart
+        k_n = np.array([c["lifts"][obj] for c in checks], float)
+        lo_hi = np.array([c["interval"][obj] for c in checks])
+        p = k_n[:, 0] / k_n[:, 1]
+        ax.errorbar(ep, 100 * p, yerr=100 * np.abs(lo_hi.T - p), marker="o", capsize=2, label=C.display_name(obj))
+    if kept is not None:
+        ax.axvline(kept, color="grey", ls=":", lw=1, label=f"kept (epoch {kept})")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("rollout check success (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(f"{run_dir.name}: {checks[0]['lifts'][obj][1]} rollouts per object, 95% Wilson", fontsize=8)
+    ax.legend(fontsize=7)
+    C.save_figure_atomic(fig, run_dir / "checks.png")
 
 
 def main():
@@ -188,7 +243,9 @@ def main():
     names = training_objects(args)
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold)
-    refs = load_references(args.references)
+    privileged = args.encoder in C.PRIVILEGED_STATES                 # state-mlp: no references needed
+    refs = {"reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0,
+            "grid": 0} if privileged else load_references(args.references)
     clustered_on = list(refs["objects"]) if "objects" in refs else []
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
     if held_out:                    # the test mug's own frames chose the references: a leak
@@ -203,10 +260,12 @@ def main():
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
+                grip=args.grip, chunk=args.chunk,
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
     X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
+    Y = chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)
@@ -218,7 +277,7 @@ def main():
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
-                camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
+                vit_dtype=getattr(args, "vit_dtype", "bf16"), camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 
@@ -226,7 +285,7 @@ def main():
     envs_by_object, vit_cache = {}, {}
     if cfg["eval_rollouts"] > 0:
         n_env = max(1, min(args.envs, cfg["eval_rollouts"]))
-        envs_by_object = {n: [C.make_env(n, camera_size, render=True, seed=args.seed + i) for i in range(n_env)]
+        envs_by_object = {n: [C.make_env(n, camera_size, render=not privileged, seed=args.seed + i) for i in range(n_env)]
                           for n in names}
 
     # 5. training loop: eq. 3 (MSE) or the GMM's NLL; every eval_every epochs a rollout check, keep the best
@@ -247,8 +306,8 @@ def main():
             raise C.DVKError(f"the loss became {entry['loss']} at epoch {epoch}; lower the learning rate")
         check = envs_by_object and (epoch % cfg["eval_every"] == 0 or epoch == cfg["epochs"])
         if check:
-            entry["success"], entry["success_per_object"] = rollout_check(model, meta, vit_cache, envs_by_object,
-                                                                          cfg, args.seed)
+            entry["success"], entry["success_per_object"], entry["lifts"] = rollout_check(
+                model, meta, vit_cache, envs_by_object, cfg, args.seed)
         last_unchecked = not envs_by_object and epoch == cfg["epochs"]           # no rollouts: keep the last
         # >=: on a tie the later, longer-trained checkpoint wins
         if last_unchecked or check and (best is None or entry["success"] >= best["success"]):
@@ -256,6 +315,8 @@ def main():
             C.save_policy(run_dir / "policy.pt", model, {**meta, "epoch": epoch, "selection": entry})
         log.append(entry)
         write_log(run_dir / "train_log.jsonl", log)
+        if check:
+            write_check_curve(run_dir, log, best["epoch"])
         bar.set_postfix(loss=f"{entry['loss']:.4f}", **({"success": entry["success"]} if check else {}))
 
     # 6. summary

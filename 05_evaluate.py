@@ -35,6 +35,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -71,6 +72,7 @@ def parse_args():
     p.add_argument("--ceiling", type=Path, help="expert ceiling JSON; default <results>/expert_ceiling.json")
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert as the policy (harness check)")
     p.add_argument("--no-train", action="store_true", help="skip the training objects' rows")
+    p.add_argument("--no-test", action="store_true", help="only the training objects' rows (e.g. a recipe check)")
     p.add_argument("--force", action="store_true", help="re-evaluate objects already in the JSON")
     return p.parse_args()
 
@@ -82,7 +84,7 @@ def groups_of(args, method) -> list[dict]:
     if args.benchmark == "intra":
         return [dict(group=f"fold{k}", run=f"intra{k}_{method}", fold=k, test=C.intra_fold(k)["test"])
                 for k in args.folds]
-    test = args.objects or (TINY_TEST if args.preset == "tiny" else C.INTER_TEST)
+    test = [] if args.no_test else args.objects or (TINY_TEST if args.preset == "tiny" else C.INTER_TEST)
     return [dict(group="inter", run=f"inter_{method}", test=test)]
 
 
@@ -123,8 +125,9 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
     meta0 = next(iter(policies.values()))[1] if policies else None
     size = meta0["camera_image_size"] if meta0 else 96
     n_env = max(1, min(args.envs, cfg["rollouts"]))
-    envs = (C.start_env_workers(folder, size, n_env, render=not args.expert) if args.workers
-            else [C.make_env(folder, size, render=not args.expert, seed=i) for i in range(n_env)])
+    render = not args.expert and not (meta0 and meta0["encoder"] in C.PRIVILEGED_STATES)    # state-mlp: no camera
+    envs = (C.start_env_workers(folder, size, n_env, render=render) if args.workers
+            else [C.make_env(folder, size, render=render, seed=i) for i in range(n_env)])
     yaws, seeds, recorded, vit_s, t0, steps = C.even_yaws(cfg["rollouts"]), {}, None, 0.0, time.time(), 0
     vit_cache, loop_s = {}, 0.0
     try:
@@ -155,8 +158,26 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
 
 # --- table, plot, strips ------------------------------------------------------------------------
 
-def per_seed_rates(entry) -> np.ndarray:
-    return np.array([np.mean([r["success"] for r in rs]) for rs in entry["seeds"].values()])     # S
+class Rate(NamedTuple):
+    """One table cell: per-seed success rates (S,) and the pooled lifts k of n rollouts."""
+    seeds: np.ndarray
+    k: int
+    n: int
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.seeds))
+
+    @property
+    def interval(self) -> tuple[float, float]:          # 95% Wilson over the pooled rollouts
+        return C.wilson(self.k, self.n)
+
+
+def rate_of(entry) -> Rate:
+    """An object's Rate over every seed's rollouts."""
+    rs = list(entry["seeds"].values())
+    return Rate(np.array([np.mean([r["success"] for r in x]) for x in rs]),
+                sum(r["success"] for x in rs for r in x), sum(len(x) for x in rs))
 
 
 def ceiling_cell(folder: str, ceiling: dict) -> str:
@@ -166,17 +187,21 @@ def ceiling_cell(folder: str, ceiling: dict) -> str:
     return "not measured" if folder in C.GRASP_HANDLES else "n/a (no expert grasp)"
 
 
-def fmt(rates) -> str:
-    return f"{100 * np.mean(rates):.1f} ± {100 * np.std(rates):.1f}"
+def fmt(rate: Rate) -> str:
+    """'40.0 (4/10, 17-69)': mean % (± std over seeds when several), lifts k/n, 95% Wilson interval %."""
+    lo, hi = rate.interval
+    sd = f" ± {100 * np.std(rate.seeds):.1f}" if len(rate.seeds) > 1 else ""
+    return f"{100 * rate.mean:.1f}{sd} ({rate.k}/{rate.n}, {100 * lo:.0f}-{100 * hi:.0f})"
 
 
 def role_averages(results: dict) -> dict:
-    """{role: per-seed mean success over that role's present objects (S,)} of one method's results."""
+    """{role: Rate} of one method: per-seed mean over that role's present objects, lifts pooled."""
     per = {}
     for e in results["objects"].values():
         if "missing" not in e:
-            per.setdefault(e["role"], []).append(per_seed_rates(e))
-    return {r: np.mean(v, axis=0) for r, v in per.items()}
+            per.setdefault(e["role"], []).append(rate_of(e))
+    return {r: Rate(np.mean([x.seeds for x in v], axis=0), sum(x.k for x in v), sum(x.n for x in v))
+            for r, v in per.items()}
 
 
 def object_label(e: dict) -> str:
@@ -192,13 +217,14 @@ def write_table(path: Path, results: dict, ceiling: dict) -> None:
     col = "Scripted expert" if results["benchmark"] == "expert" else C.method_label(results["method"])
     lines = [f"# {results['benchmark']} benchmark: {col}, preset {results['preset']}", "",
              f"Success rate (%) over {results['rollouts']} rollouts per object and seed (yaw swept over 360°), "
-             f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}. "
+             f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}; in brackets the lifts over all "
+             f"rollouts and their 95% Wilson interval (%). "
              f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",
              "", f"| Split | Object | {col} | Expert ceiling |", "|---|---|---|---|"]
     for role, label in (("train", "Train"), ("test", "Test")):
         for e in sorted(results["objects"].values(), key=lambda e: e["group"]):     # intra: fold by fold
             if e["role"] == role:
-                cell = f"missing ({e['missing']})" if "missing" in e else fmt(per_seed_rates(e))
+                cell = f"missing ({e['missing']})" if "missing" in e else fmt(rate_of(e))
                 lines.append(f"| {label} | {object_label(e)} | {cell} | {ceiling_cell(e['folder'], ceiling)} |")
     n = {r: sum(e["role"] == r and "missing" not in e for e in results["objects"].values()) for r in ("train", "test")}
     for role, avg in role_averages(results).items():
@@ -234,25 +260,25 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     for m, r in runs.items():
         for key, e in r["objects"].items():
             row = rows.setdefault(key, (e["role"], object_label(e), e["folder"], {}))
-            row[3][m] = None if "missing" in e else per_seed_rates(e)
+            row[3][m] = None if "missing" in e else rate_of(e)
     avgs = {m: role_averages(r) for m, r in runs.items()}
 
     def cells(values: dict) -> list:
         # ties share a mark; no mark when nothing succeeded (an all-zero row would be all bold)
-        means = sorted({round(100 * np.mean(v), 1) for v in values.values() if isinstance(v, np.ndarray)} - {0.0},
+        means = sorted({round(100 * v.mean, 1) for v in values.values() if isinstance(v, Rate)} - {0.0},
                        reverse=True) + [None, None]
         out_ = []
         for m in methods:
             v = values.get(m, "n/a")
-            if not isinstance(v, np.ndarray):
+            if not isinstance(v, Rate):
                 out_.append("missing" if v is None else v)
                 continue
-            c, mu = fmt(v), round(100 * np.mean(v), 1)
+            c, mu = fmt(v), round(100 * v.mean, 1)
             out_.append(f"**{c}**" if mu == means[0] and len(values) > 1 else f"*{c}*" if mu == means[1] else c)
         return out_
 
     lines = [f"# {bench} benchmark: all methods", "",
-             "Success rate (%), mean ± std over seeds; per method its own rollouts/seeds (listed below). "
+             "Success rate (%), mean ± std over seeds (lifts/rollouts pooled over seeds, 95% Wilson interval in %); per method its own rollouts/seeds (listed below). "
              "Per row the highest mean is **bold**, the second highest *italic*.", "",
              "| Split | Object | " + " | ".join(C.method_label(m) for m in methods) + " | Expert ceiling |",
              "|---|---|" + "---|" * (len(methods) + 1)]
@@ -284,13 +310,22 @@ def write_ablation_table(out: Path) -> None:
             if is_ablation(m):
                 for role in ("train", "test"):
                     if role in a and role in avgs["dvk-mlp"]:
-                        diffs.setdefault(m, {})[bench, role] = 100 * (np.mean(a[role]) - np.mean(avgs["dvk-mlp"][role]))
+                        diffs.setdefault(m, {})[bench, role] = 100 * (a[role].mean - avgs["dvk-mlp"][role].mean)
     cols = [(b, r) for b in ("intra", "inter") for r in ("train", "test") if any((b, r) in d for d in diffs.values())]
     lines = ["# Ablations (paper Table III): average success minus DVK-MLP's, percentage points", "",
              "| Ablation | " + " | ".join(f"{b} {r}" for b, r in cols) + " |", "|---|" + "---|" * len(cols)]
     lines += [f"| {C.method_label(m)} | " + " | ".join(f"{d[c]:+.1f}" if c in d else "" for c in cols) + " |"
               for m, d in diffs.items()]
     write_markdown(out / "ablation.md", lines if diffs else lines[:2] + ["No ablation evaluated beside DVK-MLP yet."])
+
+
+def delta_interval(a: Rate | None, b: Rate | None) -> tuple[float, float, float]:
+    """a - b in percentage points with Newcombe's 95% interval from the two Wilson intervals."""
+    if a is None or b is None:
+        return (np.nan,) * 3
+    (la, ua), (lb, ub), pa, pb = a.interval, b.interval, a.k / a.n, b.k / b.n
+    d = pa - pb
+    return 100 * d, 100 * (d - np.hypot(pa - la, ub - pb)), 100 * (d + np.hypot(ua - pa, pb - lb))
 
 
 def write_delta_chart(path: Path, bench: str, avgs: dict) -> None:
@@ -302,9 +337,11 @@ def write_delta_chart(path: Path, bench: str, avgs: dict) -> None:
     others = [m for m in avgs if m != "dvk-mlp"]
     fig, ax = plt.subplots(figsize=(1.2 + 0.9 * len(others), 3.2))
     for j, (role, colour) in enumerate((("train", "tab:blue"), ("test", "tab:orange"))):
-        d = [100 * (np.mean(avgs[m].get(role, np.nan)) - np.mean(avgs["dvk-mlp"].get(role, np.nan))) for m in others]
-        ax.bar(np.arange(len(others)) + (j - 0.5) * 0.38, d, 0.38, color=colour,
-               label="train" if role == "train" else "out-of-distribution")
+        d = [delta_interval(avgs[m].get(role), avgs["dvk-mlp"].get(role)) for m in others]   # (diff, lo, hi) pp
+        x = np.arange(len(others)) + (j - 0.5) * 0.38
+        ax.bar(x, [v[0] for v in d], 0.38, color=colour, label="train" if role == "train" else "out-of-distribution")
+        ax.errorbar(x, [v[0] for v in d], yerr=np.abs(np.array([[v[1] for v in d], [v[2] for v in d]]) - [v[0] for v in d]),
+                    fmt="none", ecolor="k", capsize=2, lw=0.8)
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xticks(range(len(others)), [C.method_label(m) for m in others], rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("success − DVK-MLP (pp)")
@@ -322,15 +359,18 @@ def write_box_plot(path: Path, runs: dict, roles=("train", "test")) -> None:
     cols = []
     for m, r in runs.items():
         for role in roles:
-            v = [100 * per_seed_rates(e).mean() for e in r["objects"].values() if e["role"] == role and "missing" not in e]
+            v = [rate_of(e) for e in r["objects"].values() if e["role"] == role and "missing" not in e]
             if v:
                 label = C.method_label(m) if m != "expert" else "expert"
                 cols.append((f"{label}\n{role} ({len(v)})" if len(roles) > 1 else f"{label} ({len(v)})", v))
     fig, ax = plt.subplots(figsize=(1.5 + 1.1 * len(cols), 3.2))
     if cols:
-        ax.boxplot([v for _, v in cols], tick_labels=[c for c, _ in cols], whis=(5, 95))   # paper: 5th/95th
-        for i, (_, v) in enumerate(cols):
-            ax.scatter(np.full(len(v), i + 1), v, s=10, alpha=0.6)
+        ax.boxplot([[100 * x.mean for x in v] for _, v in cols], tick_labels=[c for c, _ in cols], whis=(5, 95))
+        for i, (_, v) in enumerate(cols):          # each object: its rate and 95% Wilson interval
+            x = i + 1 + np.linspace(-0.15, 0.15, len(v))
+            p = np.array([100 * r.mean for r in v])
+            lohi = 100 * np.array([r.interval for r in v]).T
+            ax.errorbar(x, p, yerr=np.abs(lohi - p), fmt="o", ms=3, alpha=0.6, lw=0.7, capsize=1.5)
     ax.tick_params(axis="x", labelsize=7)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-5, 105)
@@ -404,7 +444,7 @@ def evaluate_method(args, cfg, method, out, ceiling) -> Path:
             if recorded is not None:
                 write_strip(strips / f"{group}_{folder}_rollout", recorded)
             t = entry["timing"]
-            print(f"{entry['name']:>18}: success {fmt(per_seed_rates(entry))} %, {t['env_steps']} env steps in "
+            print(f"{entry['name']:>18}: success % {fmt(rate_of(entry))}, {t['env_steps']} env steps in "
                   f"{t['loop_s']:.1f} s = {t['steps_per_s']:.2f} steps/s with {t['envs']} envs in lockstep "
                   f"(ViT-only bound {t['vit_only_steps_per_s']} steps/s)")
         # re-read before writing: another 05 (e.g. a second fold's lane) may have added its objects meanwhile

@@ -501,6 +501,11 @@ def _grasp_lift_env_class():
             self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
             self.next_yaw, self.next_xy = 0.0, np.zeros(2)
             self.geometry = None
+            # DART (01 --dart): N(0, action_noise) added to the EXECUTED dx, dy, dz while the grip
+            # command is not "close" (the approach, where a policy drifts; noise while the fingers
+            # close or lift mostly knocks the object away); the rng restarts from noise_seed at
+            # every reset, so a rehearsal and its replay see the same noise
+            self.action_noise, self.noise_seed = 0.0, 0
             super().__init__(**kwargs)
             self._raise_start_pose()
 
@@ -572,6 +577,13 @@ def _grasp_lift_env_class():
             self.sim.data.set_joint_qpos(self.obj.joints[0], np.concatenate([[xy[0], xy[1], z], yaw_quat(self.next_yaw)]))
             self.sim.forward()
             self.rest_z = z
+            self._noise_rng = np.random.default_rng(self.noise_seed)
+
+        def step(self, action):
+            if self.action_noise > 0 and action[3] <= 0:
+                action = np.array(action, dtype=np.float64)
+                action[:3] = np.clip(action[:3] + self._noise_rng.normal(0.0, self.action_noise, 3), -1, 1)
+            return super().step(action)
 
         def reward(self, action=None):
             return float(self._check_success())
@@ -1497,9 +1509,27 @@ def keypoints_from_keys(keys, reference_features, chunk: int = 256):
 VIT_STATES = {"dvk": "DVK", "cls": "[CLS]", "cls_gem": "[CLS]+GeM"}   # frozen ViT-S, stage-02 outputs
 IMAGE_ENCODERS = {"scratch": "Scratch", "sl": "SL", "dino": "DINO", "r3m": "R3M",     # see pixels
                   "mvp": "MVP", "vc1": "VC-1", "soup": "Soup"}
-ENCODERS = {**VIT_STATES, **IMAGE_ENCODERS}
+PRIVILEGED_STATES = {"state": "State"}      # the simulator's object pose: BC's upper bound, no vision
+ENCODERS = {**VIT_STATES, **IMAGE_ENCODERS, **PRIVILEGED_STATES}
 HEADS = {"mlp": "MLP", "rnn": "RNN"}
 ACTION_DIM = 4                   # (dx, dy, dz, grip); PROPRIO_DIM = 9 above
+GRIP_CLASSES = (-1.0, 0.0, 1.0)  # the expert's grip commands: open, hold, close
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval (lo, hi) of a success rate k/n; (0, 1) when n = 0."""
+    if n <= 0:
+        return 0.0, 1.0
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def fmt_rate(k: int, n: int) -> str:
+    """'7/10 = 70% [40-89]': the count, the rate and its 95% Wilson interval."""
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} = {100 * k / max(n, 1):.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]"
 
 
 def method_id(encoder: str, head: str, M: int = M_CANDIDATES, m: int = M_KEEP) -> str:
@@ -1545,6 +1575,19 @@ def vit_state_offline(kind: str, features: dict, references) -> torch.Tensor:
         raise DVKError("these features lack the [CLS]/GeM outputs; re-run 02_extract_features.py --force")
     cls = torch.as_tensor(np.asarray(features["cls"], np.float32))                # T x 384
     return cls if kind == "cls" else torch.cat([cls, torch.as_tensor(np.asarray(features["gem"], np.float32))], 1)
+
+
+def object_state(object_pose, folder: str, train_folders) -> torch.Tensor:
+    """state-mlp's privileged state from the simulator's object pose (T x 7: xyz + quat wxyz):
+    yaw as (sin, cos), xy, and a one-hot of the object over the training objects (all zero for
+    an unseen one): T x (4 + n_train)."""
+    pose = np.asarray(object_pose, dtype=np.float64).reshape(-1, 7)
+    w, x, y, z = pose[:, 3:].T
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    onehot = np.zeros((len(pose), len(train_folders)))
+    if folder in train_folders:
+        onehot[:, list(train_folders).index(folder)] = 1.0
+    return torch.as_tensor(np.column_stack([np.sin(yaw), np.cos(yaw), pose[:, :2], onehot]), dtype=torch.float32)
 
 
 class ViTStateEncoder:
@@ -1850,21 +1893,35 @@ class ImageEncoder(nn.Module):
 
 class MLPHead(nn.Module):
     """pi(s, z) -> a (paper eq. 3): an MLP on the standardised input; actions (dx, dy, dz, grip)
-    come out unnormalised (they already lie in [-1, 1])."""
+    come out unnormalised (they already lie in [-1, 1]). Recipe options (04 --grip / --chunk):
+    grip="ce" makes the grip a decision, a 3-way classification (open / hold / close, cross-entropy,
+    argmax) instead of a regressed number; chunk=K predicts the next K actions (ACT's action chunks,
+    ensembled over time by LivePolicy). grip="mse", chunk=1 is the paper's plain MSE MLP."""
 
-    def __init__(self, in_dim: int, out_dim: int = ACTION_DIM, hidden=(1024, 1024)):
+    def __init__(self, in_dim: int, out_dim: int = ACTION_DIM, hidden=(1024, 1024), grip: str = "mse", chunk: int = 1):
         super().__init__()
+        self.grip, self.chunk = grip, chunk
+        self.per_step = out_dim - 1 + (len(GRIP_CLASSES) if grip == "ce" else 1)
         layers, d = [], in_dim
         for h in hidden:
             layers += [nn.Linear(d, h), nn.ReLU()]
             d = h
-        self.net = nn.Sequential(*layers, nn.Linear(d, out_dim))
+        self.net = nn.Sequential(*layers, nn.Linear(d, chunk * self.per_step))
 
-    def loss(self, x, a):                            # B x in, B x 4: ||pi - a||^2 (eq. 3)
-        return ((self.net(x) - a) ** 2).sum(-1).mean()
+    def loss(self, x, a):                            # B x in, B x 4 (or B x K x 4 with chunks)
+        o = self.net(x).unflatten(-1, (self.chunk, self.per_step))                # B x K x (3 + 1|3)
+        a = a.reshape(len(a), self.chunk, -1)                                      # B x K x 4
+        if self.grip == "mse":                                                     # ||pi - a||^2 (eq. 3)
+            return ((o - a) ** 2).sum(-1).mean()
+        cls = torch.bucketize(a[..., 3].contiguous(), torch.tensor([-0.5, 0.5]))                # -1/0/+1 -> 0/1/2
+        return ((o[..., :3] - a[..., :3]) ** 2).sum(-1).mean() + F.cross_entropy(o[..., 3:].flatten(0, 1), cls.flatten())
 
-    def act(self, x, state=None):                    # B x in -> B x 4
-        return self.net(x), None
+    def act(self, x, state=None):                    # B x in -> B x 4 (chunk 1) or B x K x 4
+        o = self.net(x).unflatten(-1, (self.chunk, self.per_step))
+        if self.grip == "ce":
+            grip = torch.tensor(GRIP_CLASSES)[o[..., 3:].argmax(-1)]
+            o = torch.cat([o[..., :3], grip[..., None]], -1)
+        return (o[:, 0] if self.chunk == 1 else o), None
 
 
 class RNNGMMHead(nn.Module):
@@ -1919,7 +1976,8 @@ class BCPolicy(nn.Module):
         self.register_buffer("in_mean", torch.zeros(self.in_dim))
         self.register_buffer("in_std", torch.ones(self.in_dim))
         if spec["head"] == "mlp":
-            self.head = MLPHead(self.in_dim, ACTION_DIM, tuple(spec["hidden"]))
+            self.head = MLPHead(self.in_dim, ACTION_DIM, tuple(spec["hidden"]), spec.get("grip", "mse"),
+                                spec.get("chunk", 1))
         else:
             self.head = RNNGMMHead(self.in_dim, ACTION_DIM, spec["rnn_hidden"], spec["rnn_layers"], spec["gmm_modes"])
 
@@ -1983,27 +2041,53 @@ class Rollout:
 class LivePolicy:
     """A trained BCPolicy in the loop: the camera images of all active envs -> ONE batched encoder
     call (the frozen ViT for dvk/cls/cls_gem, resize for image encoders) -> the head -> actions.
-    The RNN head keeps an LSTM state per env slot and, as robomimic's rollouts, restarts it every
-    seq_len steps (it was trained on windows of seq_len steps from a zero state)."""
-    needs_images = True
+    state-mlp reads the object pose from each env instead (no camera). The RNN head keeps an LSTM
+    state per env slot and, as robomimic's rollouts, restarts it every seq_len steps (it was trained
+    on windows of seq_len steps from a zero state). An MLP with action chunks (K actions per call)
+    executes, as ACT's temporal ensembling, the weighted mean of every chunk's prediction for the
+    current step, weights exp(-ENSEMBLE_M * age) with the oldest prediction first."""
+    ENSEMBLE_M = 0.1
 
     def __init__(self, model: BCPolicy, meta: dict, vit: ViTStateEncoder | None = None):
         self.model, self.vit, self.seq_len = model, vit, model.spec.get("seq_len", 0)
         self.resize = model.image_encoder.resize if model.image_encoder is not None else None
-        self.state, self.count = {}, {}
+        self.privileged = model.spec["encoder"] in PRIVILEGED_STATES
+        self.needs_images = not self.privileged
+        self.train_folders = list(meta.get("train_objects", []))
+        self.chunk = model.spec.get("chunk", 1)
+        self.state, self.count, self.envs, self.chunks = {}, {}, {}, {}
 
     def reset(self, slot, env, yaw):
-        self.state[slot], self.count[slot] = None, 0
+        self.state[slot], self.count[slot], self.envs[slot], self.chunks[slot] = None, 0, env, []
+        if self.privileged:
+            self.folders = {**getattr(self, "folders", {}), slot: env.geometry.folder}
 
     def begin(self, slot, env, obs):
         pass
 
+    def ensemble(self, a, slots) -> torch.Tensor:
+        """B x K x 4 chunks -> B x 4: each slot's action for its current step from all its chunks."""
+        out = []
+        for j, i in enumerate(slots):
+            self.chunks[i] = [(t, c) for t, c in self.chunks[i] if self.count[i] - t < self.chunk]
+            self.chunks[i].append((self.count[i], a[j]))
+            preds = torch.stack([c[self.count[i] - t] for t, c in self.chunks[i]])        # n x 4 (oldest first)
+            w = torch.exp(-self.ENSEMBLE_M * torch.arange(len(preds), dtype=torch.float32))
+            out.append((w[:, None] * preds).sum(0) / w.sum())
+            self.count[i] += 1
+        return torch.stack(out)
+
     @torch.inference_mode()
     def act(self, obs_list, slots):
-        images = np.stack([image_from_obs(o) for o in obs_list])                 # B x H x W x 3
-        if self.vit is not None:
+        if self.privileged:                                                       # B x (4 + n_train)
+            obs = torch.cat([object_state(np.concatenate(self.envs[i].object_pose()), self.folders[i],
+                                          self.train_folders) for i in slots])
+            kp = None
+        elif self.vit is not None:
+            images = np.stack([image_from_obs(o) for o in obs_list])             # B x H x W x 3
             obs, kp = self.vit(images)                                            # B x D, B x m x 2
         else:
+            images = np.stack([image_from_obs(o) for o in obs_list])
             obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
         s = torch.as_tensor(np.stack([proprio_from_obs(o) for o in obs_list]))  # B x 9
         if self.seq_len:                                                          # LSTM state per slot
@@ -2019,7 +2103,9 @@ class LivePolicy:
             for j, i in enumerate(slots):
                 self.state[i] = (h[:, j:j + 1], c[:, j:j + 1])
         else:
-            a, _ = self.model.act(obs, s)                                         # B x 4
+            a, _ = self.model.act(obs, s)                                         # B x 4 or B x K x 4
+            if a.dim() == 3:
+                a = self.ensemble(a, slots)
         a = a.clamp(-1, 1)
         # robosuite's Panda gripper moves by 0.2 * sign(grip) every step, so any small non-zero
         # regression output would drift it shut (or open) on the way to the object; the expert's
@@ -2033,11 +2119,14 @@ def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None) -> 
     (one ViT in memory for every seed/method with the same backbone and references)."""
     vit = None
     if model.spec["encoder"] in VIT_STATES:
-        key = (model.spec["encoder"], meta["backbone"], meta["references_digest"], meta["vit_image_size"])
+        # the dtype stage 02 computed the training features in (bf16 keys depend slightly on the
+        # batch size, fp32 ones do not: with fp32 the live K(I) equals 04's offline K(I) exactly)
+        dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}[meta.get("vit_dtype", "bf16")]
+        key = (model.spec["encoder"], meta["backbone"], meta["references_digest"], meta["vit_image_size"], dtype)
         cache = {} if cache is None else cache
         if key not in cache:
             cache[key] = ViTStateEncoder(model.spec["encoder"], meta["backbone"], meta["references"].numpy(),
-                                         meta["vit_image_size"])
+                                         meta["vit_image_size"], dtype=dtype)
         vit = cache[key]
     return LivePolicy(model, meta, vit)
 
@@ -2072,6 +2161,80 @@ def even_yaws(n: int) -> list[float]:
     """n yaws swept evenly over 360 deg (paper Sec. V: 50 rollouts rotating the object), as the
     expert ceiling sweep: 0, 360/n, ..."""
     return [float(y) for y in np.arange(n) * 360.0 / n]
+
+
+# --- where the keypoints land: MuJoCo segmentation of the policy camera ----------------------
+
+SEG_CLASSES = ("object", "gripper", "robot", "table", "background")
+_SEG_PREFIX = (("obj_", 0), ("gripper0_", 1), ("robot0_", 2), ("fixed_mount0_", 2), ("table", 3))
+
+
+def geom_classes(env) -> np.ndarray:
+    """ngeom: the SEG_CLASSES index of every geom, from the name of its body (the arm's mount
+    counts as robot; floor, walls and markers as background)."""
+    m = env.sim.model
+    out = np.full(m.ngeom, len(SEG_CLASSES) - 1)
+    for g in range(m.ngeom):
+        body = m.body_id2name(int(m.geom_bodyid[g])) or ""
+        out[g] = next((c for p, c in _SEG_PREFIX if body.startswith(p)), out[g])
+    return out
+
+
+def segment(env, size: int, classes: np.ndarray | None = None) -> np.ndarray:
+    """size x size SEG_CLASSES indices of the policy camera's view, upright like image_from_obs."""
+    import mujoco
+
+    seg = env.sim.render(size, size, camera_name=CAMERA_NAME, segmentation=True)[::-1]   # S x S x (type, id)
+    classes = geom_classes(env) if classes is None else classes
+    out = np.full(seg.shape[:2], len(SEG_CLASSES) - 1)
+    geom = seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM)
+    out[geom] = classes[seg[..., 1][geom]]
+    return out
+
+
+def keypoint_classes(seg: np.ndarray, kp: np.ndarray, grid: int) -> np.ndarray:
+    """m keypoints (x, y in [-1, 1], patch centres of a grid x grid ViT grid) -> m SEG_CLASSES
+    indices: the class covering most of the keypoint's patch in the segmentation (S x S)."""
+    S = seg.shape[0]
+    col = np.clip(((np.asarray(kp)[:, 0] + 1) / 2 * grid).astype(int), 0, grid - 1)
+    row = np.clip(((np.asarray(kp)[:, 1] + 1) / 2 * grid).astype(int), 0, grid - 1)
+    cell = lambda i: slice(i * S // grid, max((i + 1) * S // grid, i * S // grid + 1))
+    return np.array([np.bincount(seg[cell(r), cell(c)].ravel(), minlength=len(SEG_CLASSES)).argmax()
+                     for r, c in zip(row, col)])
+
+
+class KeypointCensus:
+    """Wraps a harness policy (in-process envs): every `every`-th step of each rollout, where each of
+    the m keypoints of the camera frame lands (SEG_CLASSES, from the segmentation of the same
+    camera at the same instant); counts[k, c] tallies reference k on class c. The keypoints are
+    the policy's own (DVK) or, for the scripted expert, computed by `vit` from the frame."""
+    needs_images = True
+
+    def __init__(self, inner, vit: ViTStateEncoder, grid: int, every: int = 5):
+        self.inner, self.vit, self.grid, self.every = inner, vit, grid, every
+        self.counts = np.zeros((len(vit.references), len(SEG_CLASSES)), np.int64)
+        self.envs, self.t, self.classes = {}, {}, {}
+
+    def reset(self, slot, env, yaw):
+        self.envs[slot], self.t[slot] = env, 0
+        self.inner.reset(slot, env, yaw)
+
+    def begin(self, slot, env, obs):
+        self.inner.begin(slot, env, obs)
+
+    def act(self, obs_list, slots):
+        a, kp = self.inner.act(obs_list, slots)
+        due = [j for j, i in enumerate(slots) if self.t[i] % self.every == 0]
+        if due:
+            kps = kp[due] if kp is not None else self.vit(np.stack([image_from_obs(obs_list[j]) for j in due]))[1].numpy()
+            for j, k in zip(due, kps):
+                env = self.envs[slots[j]]
+                cls = self.classes.setdefault(id(env), geom_classes(env))
+                seg = segment(env, image_from_obs(obs_list[j]).shape[0], cls)
+                self.counts[np.arange(len(k)), keypoint_classes(seg, k, self.grid)] += 1
+        for i in slots:
+            self.t[i] += 1
+        return a, kp
 
 
 # --- environments in worker processes (05_evaluate.py --workers) -------------------------------

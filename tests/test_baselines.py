@@ -159,10 +159,10 @@ def test_comparison_marks_best_and_second_and_ablations_are_differences(tmp_path
     fake_results(tmp_path, "cls-mlp", [0.5], [0.3, 0.3])
     stage05().write_comparison(tmp_path, "inter", {})
     rows = {line.split("|")[1].strip() + line.split("|")[2].strip(): [c.strip() for c in line.strip("|").split("|")][2:5]
-            for line in (tmp_path / "inter_comparison.md").read_text().splitlines() if line.startswith("|") and "±" in line}
-    # columns: DVK-MLP, [CLS]-MLP, Scratch-MLP
-    assert rows["Train Avg."] == ["*60.0 ± 0.0*", "50.0 ± 0.0", "**80.0 ± 0.0**"]
-    assert rows["Out-Of-Distribution Avg."] == ["**40.0 ± 0.0**", "*30.0 ± 0.0*", "20.0 ± 0.0"]
+            for line in (tmp_path / "inter_comparison.md").read_text().splitlines() if line.startswith("|") and "/" in line}
+    # columns: DVK-MLP, [CLS]-MLP, Scratch-MLP; lifts pooled over objects, 95% Wilson: 6/10 -> 31-83 %, ...
+    assert rows["Train Avg."] == ["*60.0 (6/10, 31-83)*", "50.0 (5/10, 24-76)", "**80.0 (8/10, 49-94)**"]
+    assert rows["Out-Of-Distribution Avg."] == ["**40.0 (8/20, 22-61)**", "*30.0 (6/20, 15-52)*", "20.0 (4/20, 8-42)"]
     assert "| [CLS]-MLP | -10.0 | -10.0 |" in (tmp_path / "ablation.md").read_text()
     assert (tmp_path / "inter_delta.png").exists() and (tmp_path / "inter_box_all.png").exists()
 

@@ -63,16 +63,17 @@ def test_tiny_benchmark_outputs_and_json_matches_table(chain):
         if e["name"] == "Kidcup":
             assert "missing" in e and cells[2].startswith("missing")
             continue
-        rates = [np.mean([r["success"] for r in rs]) for rs in e["seeds"].values()]
+        k = sum(r["success"] for r in e["seeds"]["0"])
+        lo, hi = C.wilson(k, 2)
         assert len(e["seeds"]["0"]) == 2 and all(0 < r["steps"] <= 30 for r in e["seeds"]["0"])
-        assert cells[2] == f"{100 * np.mean(rates):.1f} ± {100 * np.std(rates):.1f}"
+        assert cells[2] == f"{50.0 * k:.1f} ({k}/2, {100 * lo:.0f}-{100 * hi:.0f})"
         if e["role"] == "train":        # the expert ceiling sits beside every training object
             assert cells[3] == f"{100 * ceiling[e['folder']]['rate']:.1f} (2 yaws)", cells
         else:
             assert cells[3] == "not measured"          # Mug A: the expert can grasp it, not swept here
-    train_avg = np.mean([np.mean([r["success"] for r in data["objects"][k]["seeds"]["0"]])
-                         for k in data["objects"] if data["objects"][k]["role"] == "train"])
-    assert re.search(rf"\| Train Avg\. \| \(2 objects\) \| {100 * train_avg:.1f} ± 0\.0 \|", table)
+    lifts = sum(r["success"] for e in data["objects"].values() if e["role"] == "train" for r in e["seeds"]["0"])
+    lo, hi = C.wilson(lifts, 4)                     # the average pools the 2 x 2 rollouts
+    assert f"| Train Avg. | (2 objects) | {25.0 * lifts:.1f} ({lifts}/4, {100 * lo:.0f}-{100 * hi:.0f}) |" in table
     assert "Missing (not evaluated, not in the averages): Kidcup." in table
 
 
@@ -93,8 +94,10 @@ def test_expert_through_the_harness_reproduces_its_ceiling(tmp_path):
     assert [r["yaw_deg"] for r in rollouts] == ceiling["yaws_deg"]
     assert [r["success"] for r in rollouts] == ceiling["success"]
     assert 0 < sum(ceiling["success"]) < 4                          # both outcomes occur
-    assert f"| Train | Mug D | {100 * ceiling['rate']:.1f} ± 0.0 | {100 * ceiling['rate']:.1f} (4 yaws) |" in \
-        (tmp_path / "expert.md").read_text()
+    k = sum(ceiling["success"])
+    lo, hi = C.wilson(k, 4)
+    assert f"| Train | Mug D | {100 * ceiling['rate']:.1f} ({k}/4, {100 * lo:.0f}-{100 * hi:.0f}) | " \
+           f"{100 * ceiling['rate']:.1f} (4 yaws) |" in (tmp_path / "expert.md").read_text()
 
 
 def test_evaluating_before_training(tmp_path):

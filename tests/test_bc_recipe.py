@@ -1,0 +1,182 @@
+"""The behaviour-cloning recipe (issue: BC that learns the expert): Wilson intervals, the privileged
+state of state-mlp, the grip decision and action chunks of the MLP head, temporal ensembling,
+DART noise in the env, and one trained policy that lifts in the closed loop.
+
+    python -m pytest -q tests/test_bc_recipe.py
+"""
+import importlib.util
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import common as C
+from conftest import ROOT, run_script as run
+
+
+def stage(n):
+    spec = importlib.util.spec_from_file_location(f"stage{n}", ROOT / {4: "04_train_bc.py", 5: "05_evaluate.py"}[n])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_wilson_on_planted_counts():
+    """Textbook 95% Wilson score intervals (z = 1.96)."""
+    for (k, n), (lo, hi) in {(0, 10): (0.0, 0.2775), (5, 10): (0.2366, 0.7634), (10, 10): (0.7225, 1.0),
+                             (6, 36): (0.0787, 0.3189), (8, 20): (0.2188, 0.6134)}.items():
+        assert C.wilson(k, n) == pytest.approx((lo, hi), abs=1e-4), (k, n)
+    assert C.wilson(0, 0) == (0.0, 1.0)
+    assert C.fmt_rate(6, 36) == "6/36 = 17% [8-32]"
+
+
+def test_newcombe_delta_interval_on_planted_counts():
+    """05's delta chart: 8/10 - 5/10 = +30 pp, Newcombe's interval from the two Wilson intervals."""
+    s5 = stage(5)
+    a, b = s5.Rate(np.array([0.8]), 8, 10), s5.Rate(np.array([0.5]), 5, 10)
+    d, lo, hi = s5.delta_interval(a, b)
+    assert d == pytest.approx(30.0)
+    assert lo == pytest.approx(100 * (0.3 - math.hypot(0.8 - 0.4902, 0.7634 - 0.5)), abs=0.05)
+    assert hi == pytest.approx(100 * (0.3 + math.hypot(0.9433 - 0.8, 0.5 - 0.2366)), abs=0.05)
+    assert lo < 0 < d < hi                          # 8/10 vs 5/10 is not a lead
+
+
+def test_object_state_reads_yaw_xy_and_which_object():
+    yaw = math.radians(90)
+    pose = np.array([[0.01, -0.02, 0.9, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]])
+    st = C.object_state(pose, "b", ["a", "b", "c"])
+    assert st.shape == (1, 7)
+    assert st[0].tolist() == pytest.approx([1.0, 0.0, 0.01, -0.02, 0.0, 1.0, 0.0], abs=1e-6)
+    assert C.object_state(pose, "unseen", ["a", "b", "c"])[0, 4:].tolist() == [0, 0, 0]   # test object: no one-hot
+
+
+def test_chunk_targets_stay_inside_their_episode():
+    Y = torch.arange(5, dtype=torch.float32)[:, None].repeat(1, 4)               # frames 0..4, episodes [0,3), [3,5)
+    Yc = stage(4).chunk_targets(Y, np.array([0, 3, 5]), 3)
+    assert Yc[:, :, 0].tolist() == [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
+
+
+def test_grip_head_is_a_three_way_decision():
+    """grip='ce': the head's grip is the argmax of open/hold/close, trained by cross-entropy; it
+    learns a grip that a regression would average to 0.3 (-> hold) from 70 % close, 30 % hold."""
+    torch.manual_seed(0)
+    head = C.MLPHead(1, hidden=(16,), grip="ce", chunk=2)
+    x = torch.zeros(100, 1)
+    a = torch.zeros(100, 2, 4)
+    a[:70, :, 3] = 1.0
+    opt = torch.optim.Adam(head.parameters(), 1e-2)
+    for _ in range(200):
+        opt.zero_grad()
+        head.loss(x, a.flatten(1)).backward()
+        opt.step()
+    out, _ = head.act(x[:1])
+    assert out.shape == (1, 2, 4) and out[0, :, 3].tolist() == [1.0, 1.0]
+    mse = C.MLPHead(1, hidden=(16,))
+    assert mse.act(x[:1])[0].shape == (1, 4)                                     # the paper's head: one action
+
+
+def test_temporal_ensembling_weights_the_older_predictions_first():
+    spec = dict(encoder="state", head="mlp", hidden=[8], state_dim=2, chunk=3)
+    pol = C.LivePolicy(C.BCPolicy(spec), {"train_objects": []})
+    pol.count[0], pol.chunks[0] = 0, []
+    first = pol.ensemble(torch.tensor([[[1.0] * 4, [2.0] * 4, [3.0] * 4]]), [0])
+    assert first.tolist() == [[1.0] * 4]
+    second = pol.ensemble(torch.tensor([[[5.0] * 4, [6.0] * 4, [7.0] * 4]]), [0])  # step 1: 2.0 (old), 5.0 (new)
+    w = math.exp(-pol.ENSEMBLE_M)
+    assert second[0, 0].item() == pytest.approx((2.0 + w * 5.0) / (1 + w))
+
+
+def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
+    env = C.make_env("Mug D", render=False)
+    try:
+        def trajectory(noise, seed, grip=-1.0):
+            env.action_noise, env.noise_seed = noise, seed
+            env.set_next_placement(0.0)
+            env.reset()
+            for _ in range(5):
+                obs, *_ = env.step(np.array([0.3, 0.0, 0.0, grip]))
+            return obs["robot0_eef_pos"].copy()
+        clean, a, b, c = trajectory(0, 0), trajectory(0.2, 1), trajectory(0.2, 1), trajectory(0.2, 2)
+        assert np.allclose(a, b) and np.linalg.norm(a - clean) > 1e-3 and np.linalg.norm(a - c) > 1e-3
+        assert np.allclose(trajectory(0.2, 1, grip=1.0), trajectory(0, 0, grip=1.0))    # closing: no noise
+    finally:
+        env.close()
+
+
+def test_state_mlp_trained_on_four_mug_demos_lifts_in_the_closed_loop(tmp_path):
+    """CI-budget end-to-end: 4 Mug D demos (32 px camera, unused), state-mlp trained by stage 04 with
+    the default recipe (no rollout checks, last epoch kept), rolled out closed loop at the demos'
+    yaws through the evaluation harness: at least one lift."""
+    demos, runs = tmp_path / "demos", tmp_path / "runs"
+    run("01_collect_demos.py", "--objects", "Mug D", "--demos", 4, "--image-size", 32, "--out", demos)
+    run("04_train_bc.py", "--preset", "cpu", "--encoder", "state", "--objects", "Mug D", "--demos", demos,
+        "--runs", runs, "--epochs", 15, "--eval-rollouts", 0)
+    model, meta = C.load_policy(runs / "inter_state-mlp_s0" / "policy.pt", "04")
+    yaws = [math.degrees(y) % 360 for y in np.load(demos / "Room_Essentials_Mug_White_Yellow.npz")["yaw"]]
+    envs = [C.make_env("Mug D", render=False, seed=i) for i in range(2)]
+    try:
+        rollouts = C.run_lockstep(envs, C.make_live_policy(model, meta), yaws, C.HORIZON)
+    finally:
+        for e in envs:
+            e.close()
+    assert all(r.error is None for r in rollouts)
+    assert sum(r.success for r in rollouts) >= 1, [(r.yaw_deg, r.steps) for r in rollouts]
+
+
+def test_live_keypoints_equal_the_offline_keypoints_04_trained_on(chain, tmp_path):
+    """04 computes K(I) offline from stage 02's saved keys; 05 computes it live from the frames.
+    With the features in fp32 (02 --dtype fp32, recorded in the policy, used by the live ViT) they
+    are the same on the same frames, whatever the live batch size (1 or 4 envs).  (In bf16 the
+    keys depend on the batch size: measured 14 of 1550 keypoints moved between batches 16 and 4.)"""
+    demos, feats = chain["demos"], tmp_path / "features"
+    run("02_extract_features.py", "--preset", "tiny", "--objects", "Mug D", "--demos", demos, "--out", feats,
+        "--dtype", "fp32")
+    run("04_train_bc.py", "--preset", "tiny", "--objects", "Mug D", "--demos", demos, "--features", feats,
+        "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--name", "fp32",
+        "--eval-rollouts", 0)
+    model, meta = C.load_policy(tmp_path / "fp32" / "policy.pt", "04")
+    assert meta["vit_dtype"] == "fp32"
+    folder = C.folder_name("Mug D")
+    offline = C.vit_state_offline("dvk", dict(np.load(feats / f"{folder}.npz")), meta["references"].numpy())
+    demo = np.load(demos / f"{folder}.npz")
+    idx = np.arange(0, len(demo["images"]), 9)[:12]
+    obs = [{f"{C.CAMERA_NAME}_image": demo["images"][i][::-1], "robot0_eef_pos": demo["proprio"][i, :3],
+            "robot0_eef_quat": demo["proprio"][i, 3:7], "robot0_gripper_qpos": demo["proprio"][i, 7:]} for i in idx]
+    policy = C.make_live_policy(model, meta)
+    for B in (1, 4):
+        live = np.concatenate([policy.act(obs[j:j + B], list(range(B)))[1] for j in range(0, len(obs), B)])
+        assert np.array_equal(live.reshape(len(idx), -1), offline[idx].numpy()), B
+
+
+def test_segmentation_names_what_lies_under_known_points():
+    """A scene where the answer is known: world points projected into the policy camera (at the
+    start: the mug's centre, the arm's base link, a table point; after the hand came down: a
+    finger) fall on object, robot, table and gripper in the segmentation, the frame's top-left
+    corner (the wall) on background, and a keypoint put on each of those pixels (grid = image side:
+    one pixel per patch) gets the same class."""
+    from robosuite.utils import camera_utils as CU
+
+    S = 128
+    env = C.make_env("Mug D", image_size=S)
+    try:
+        body = lambda n: env.sim.data.body_xpos[env.sim.model.body_name2id(n)].copy()
+        project = lambda p: CU.project_points_from_world_to_camera(
+            np.array(p), CU.get_camera_transform_matrix(env.sim, C.CAMERA_NAME, S, S), S, S)
+        env.set_next_placement(0.0)
+        env.reset()
+        start = [env.object_pose()[0] + [0, 0, 0.02], body("robot0_link0"), [0.1, -0.1, C.TABLE_TOP_Z + 0.001]]
+        px, seg0 = list(project(start)), C.segment(env, S)
+        for _ in range(26):                                    # bring the hand down into the frame
+            env.step(np.array([0.5, 0.0, -0.5, -1.0]))
+        px.append(project([body("gripper0_right_leftfinger")])[0])
+        seg1 = C.segment(env, S)
+        assert all(0 < r < S - 1 and 0 < c < S - 1 for r, c in px), px
+        got = [seg0[r, c] for r, c in px[:3]] + [seg1[px[3][0], px[3][1]], seg1[2, 2]]
+        assert [C.SEG_CLASSES[g] for g in got] == ["object", "robot", "table", "gripper", "background"]
+        kp = np.array([[2 * (c + 0.5) / S - 1, 2 * (r + 0.5) / S - 1] for r, c in px[3:] + [(2, 2)]])
+        assert C.keypoint_classes(seg1, kp, S).tolist() == [1, 4]
+        share = np.bincount(seg0.ravel(), minlength=5) / seg0.size
+        assert share.sum() == pytest.approx(1.0) and 0.01 < share[0] < 0.2 and share[3] > 0.3   # mug small, table large
+    finally:
+        env.close()
