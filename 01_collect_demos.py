@@ -46,17 +46,20 @@ def parse_args():
     p.add_argument("--dart", type=float, default=0.0, help="DART: std of Gaussian noise added to the executed "
                    "dx, dy, dz while the grip is not closing (action units; 0.1 = 5 mm per step); the recorded label stays the "
                    "expert's clean action")
+    p.add_argument("--no-expert-noise", action="store_true", help="the expert always takes its best grasp with "
+                   "fixed waypoints (default: one of its best three at random, waypoints jittered by a few mm)")
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
     p.add_argument("--results", type=Path, default=Path("results"), help="where --ceiling writes its JSON")
     return p.parse_args()
 
 
-def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0):
+def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,
+                   noise: bool = True):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz."""
     rng = np.random.default_rng(seed)
     env = C.make_env(name, image_size=image_size, render=True, seed=seed)
-    expert = C.ScriptedExpert(env, rng, noise=True, tries=3)
+    expert = C.ScriptedExpert(env, rng, noise=noise, tries=3)
     env.action_noise = dart                                      # DART: the executed actions are perturbed
     images, proprio, actions, poses, starts = [], [], [], [], [0]
     episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": []}
@@ -103,7 +106,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
         seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
-        control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), camera=np.str_(json.dumps(C.camera_spec())))
+        control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec())))
     return arrays, stats
 
 
@@ -173,7 +176,7 @@ def main():
             continue
         with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
             arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
-                                           args.seed + 1000 * i, bar, args.dart)
+                                           args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise)
         C.save_npz_atomic(path, **arrays)
         contact_sheet(arrays, out / f"{folder}_contact.png")
         summary.append((C.display_name(folder), stats))

@@ -60,7 +60,76 @@ def parse_args():
                    "default: the training objects")
     p.add_argument("--heatmap-ref", type=int, help="which reference (rank by votes, 0: most voted) the similarity "
                    "figure shows; default: the one whose keypoints sit on the most salient patches")
+    p.add_argument("--census", action="store_true", help="instead of clustering: where the keypoints of --out's "
+                   "references land (segmentation), over expert episodes and --census-policy's unseen-object rollouts")
+    p.add_argument("--census-policy", type=Path, help="a DVK policy.pt rolled out on --census-objects")
+    p.add_argument("--census-objects", nargs="+", default=["Mug A", "Hammer", "Spatula"], help="unseen objects")
+    p.add_argument("--census-rollouts", type=int, default=4, help="rollouts (even yaws) per object")
+    p.add_argument("--results", type=Path, default=Path("results"), help="where --census writes keypoint_census.*")
     return p.parse_args()
+
+
+def census(args, names) -> None:
+    """Where the m keypoints land (object / gripper / robot / table / background, MuJoCo
+    segmentation of the policy camera, every 5th step): the scripted expert's episodes on the
+    training objects (the states the demos visit) and the DVK policy's rollouts on unseen objects.
+    Writes <results>/keypoint_census.json, .md and .png (paper Fig. 3 with a legend)."""
+    import matplotlib.pyplot as plt
+
+    refs = C.load_npz(args.out, "python 03_cluster_references.py")
+    vit = C.ViTStateEncoder("dvk", str(refs["backbone"]), refs["reference_features"], int(refs["image_size"]))
+    with np.load(args.demos / f"{C.folder_name(names[0])}.npz") as d:
+        size = int(d["image_size"])
+    sets = {"expert, training objects": [(n, None) for n in names]}
+    if args.census_policy:
+        pol = C.load_policy(args.census_policy, "python 04_train_bc.py")
+        sets["DVK-MLP, unseen objects"] = [(n, pol) for n in args.census_objects]
+    table, examples = {}, {}
+    for label, jobs in sets.items():
+        counts = np.zeros((len(refs["reference_features"]), len(C.SEG_CLASSES)), np.int64)
+        for name, pol in jobs:
+            envs = [C.make_env(name, size, render=True, seed=i) for i in range(2)]
+            probe = C.KeypointCensus(C.ExpertPolicy(envs) if pol is None else C.make_live_policy(*pol), vit, int(refs["grid"]))
+            C.run_lockstep(envs, probe, C.even_yaws(args.census_rollouts), C.HORIZON)
+            for e in envs:
+                e.close()
+            counts += probe.counts
+            examples.setdefault(label, probe.example)
+        table[label] = dict(counts=counts.tolist(), share={c: float(v) for c, v in zip(C.SEG_CLASSES, counts.sum(0) / counts.sum())},
+                            references_mostly_on={c: int(v) for c, v in zip(C.SEG_CLASSES, np.bincount(
+                                counts.argmax(1), minlength=len(C.SEG_CLASSES)))})
+        print(f"{label}: " + ", ".join(f"{c} {100 * v:.1f}%" for c, v in table[label]["share"].items()))
+    out = C.ensure_writable_dir(args.results)
+    C.save_json_atomic(out / "keypoint_census.json", dict(references=str(args.out), rollouts=args.census_rollouts,
+                                                          objects={k: [n for n, _ in v] for k, v in sets.items()}, sets=table))
+    lines = ["| keypoints of | " + " | ".join(C.SEG_CLASSES) + " | references mostly on robot or background |",
+             "|---|" + "---|" * (len(C.SEG_CLASSES) + 1)]
+    lines += [f"| {k} | " + " | ".join(f"{100 * v:.1f}%" for v in t["share"].values()) +
+              f" | {t['references_mostly_on']['robot'] + t['references_mostly_on']['background']} of {len(t['counts'])} |"
+              for k, t in table.items()]
+    C.write_atomic(out / "keypoint_census.md", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+    colours = plt.cm.tab10(np.arange(len(C.SEG_CLASSES)))
+    fig, axes = plt.subplots(len(table), 2, figsize=(10, 3.2 * len(table)), squeeze=False,
+                             gridspec_kw=dict(width_ratios=(1, 2.2)))
+    for r, (label, t) in enumerate(table.items()):
+        frame, kp, on = examples[label] or (np.zeros((size, size, 3), np.uint8), np.zeros((0, 2)), np.zeros(0, int))
+        px = (kp + 1) / 2 * size
+        axes[r, 0].imshow(frame)
+        axes[r, 0].scatter(px[:, 0], px[:, 1], s=24, c=colours[on], edgecolors="black", linewidths=0.5)
+        axes[r, 0].set_title(label, fontsize=8)
+        axes[r, 0].axis("off")
+        share = np.array(t["counts"], float) / np.maximum(np.array(t["counts"]).sum(1, keepdims=True), 1)   # m x 5
+        left = np.zeros(len(share))
+        for c, name in enumerate(C.SEG_CLASSES):
+            axes[r, 1].bar(np.arange(len(share)), share[:, c], bottom=left, color=colours[c], label=name, width=0.9)
+            left += share[:, c]
+        axes[r, 1].set_xlabel("reference k (most voted first)")
+        axes[r, 1].set_ylabel("share of its keypoints")
+        axes[r, 1].set_title(f"{label}: where each reference's keypoint lands", fontsize=8)
+    axes[0, 1].legend(fontsize=7, ncol=5, loc="lower center", bbox_to_anchor=(0.5, 1.08))
+    fig.tight_layout()
+    C.save_figure_atomic(fig, out / "keypoint_census.png")
+    print("\n".join(lines) + f"\nwrote {out / 'keypoint_census.json'}, .md and .png")
 
 
 def load_features(name: str, folder: str, features_dir: Path) -> dict:
@@ -211,6 +280,9 @@ def main():
     if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
         raise C.DVKError(f"need --every >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
                          f"M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
+    if args.census:
+        census(args, names)
+        return
     figures = C.ensure_writable_dir(args.figures or args.out.parent / ("figures" + (f"_intra{args.fold}" if intra else "")))
 
     # 2. the training objects' features, all from one extraction

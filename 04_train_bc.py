@@ -13,15 +13,20 @@ with Adam. One training loop serves every method = --encoder x --head (common.BC
               paper Table III; saved by stage 02 too); scratch (robomimic: ResNet-18 + spatial
               softmax (32 keypoints) + linear 64, random 76/84 crops, trained on the demo images);
               sl, dino, r3m (frozen pretrained ResNet-50 + spatial softmax), mvp, vc1, soup (frozen
-              MAE ViT-B/16 [CLS]) from local weight files (--weights; they cannot download here)
+              MAE ViT-B/16 [CLS]) from local weight files (--weights; they cannot download here);
+              state (state-mlp: the simulator's object yaw as sin/cos, its xy and a one-hot of the
+              training object, from the demos' object_pose: no vision, the upper bound of BC here)
     heads     mlp (eq. 3) or rnn (robomimic BC-RNN: LSTM 2 layers -> 5-mode GMM, NLL on windows of 10)
+    recipe    --grip ce (the grip as a 3-way open/hold/close decision) and --chunk K (K actions per
+              call, temporally ensembled in the loop); --grip mse --chunk 1 is the paper's MLP
 As in the paper (after robomimic) the policy is rolled out in the training environments every
-`eval_every` epochs and the checkpoint with the best success is kept (ties: the later one).
+`eval_every` epochs and the checkpoint with the best success is kept (ties: the later one); the
+checks use fixed yaws half a step off 05's, and their curve is saved (checks.json, checks.png).
 Presets (an epoch = `steps` gradient steps, robomimic's convention):
     paper  600 epochs x 500 steps, batch 16, lr 1e-4, MLP 1024-1024, rollouts every 20 epochs:
            10 per training object (yaws evenly over 360 deg), horizon 200; RNN 2 x 1000
     cpu    100 epochs x 100 steps, batch 64, lr 1e-3, MLP 1024-1024, every 20 epochs:
-           3 rollouts per training object, horizon 200. Image encoders: 40 epochs x 50 steps of
+           10 rollouts per training object, horizon 200. Image encoders: 40 epochs x 50 steps of
            batch 32, every 10 epochs; RNN: 2 x 400, 4 sequences x 25 steps per epoch
     tiny   20 epochs x 25 steps, batch 64, lr 1e-3, MLP 256-256, one check after the last epoch:
            1 rollout per training object, horizon 30 (a smoke test of the mechanics: nothing lifts
@@ -35,10 +40,12 @@ Presets (an epoch = `steps` gradient steps, robomimic's convention):
     python 04_train_bc.py --preset cpu --encoder r3m --weights ~/r3m_50/model.pt
     python 04_train_bc.py --preset paper --benchmark intra --fold 0      # features/references_intra0.npz (03 --fold 0)
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
+    python 04_train_bc.py --preset cpu --encoder state --grip ce --chunk 10  # state-mlp (needs no 02/03)
 
 Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
 size, camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
-per epoch: loss; and success where rolled out). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
+per epoch: loss; and success where rolled out), runs/<name>/checks.json + checks.png (the
+rollout checks: lifts k/n per object, 95% Wilson interval, vs epoch). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
 with <method> = <encoder>-<head> (dvk-mlp, scratch-rnn, clsgem-mlp, dvk-mlp-M25m12, ...).
 """
 from __future__ import annotations
@@ -91,6 +98,7 @@ def parse_args():
     p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
                    "temporally ensembled in the loop); 1 = one action (the paper's)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
+    p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
@@ -179,16 +187,6 @@ def check_yaws(n: int, seed: int) -> list[float]:
     return [(y + 180.0 / n + 7.0 * seed) % 360 for y in C.even_yaws(n)]
 
 
-def chunk_targets(Y, starts, K: int) -> torch.Tensor:
-    """T x 4 actions -> T x K x 4: each frame's next K actions inside its episode (the last one
-    repeated past the episode's end)."""
-    if K == 1:
-        return Y
-    idx = torch.arange(len(Y))[:, None] + torch.arange(K)                          # T x K
-    ends = torch.as_tensor(np.repeat(starts[1:], np.diff(starts)) - 1)            # T: last frame of its episode
-    return Y[torch.minimum(idx, ends[:, None])]
-
-
 def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
     """Lifts of the current weights in the training environments at check_yaws:
     (mean success, {object: success}, {object: [k, n]})."""
@@ -202,42 +200,13 @@ def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
     return float(np.mean(list(rates.values()))), rates, counts
 
 
-def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
-    """checks.json (per check: epoch, lifts k/n per object, Wilson interval) and checks.png
-    (success vs epoch per training object, 95% intervals, the kept epoch marked)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    checks = [dict(epoch=e["epoch"], loss=e["loss"], lifts=e["lifts"],
-                   interval={o: C.wilson(*kn) for o, kn in e["lifts"].items()}) for e in log if "lifts" in e]
-    C.save_json_atomic(run_dir / "checks.json", dict(kept_epoch=kept, checks=checks))
-    if not checks:
-        return
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    for j, obj in enumerate(checks[0]["lifts"]):
-        ep = np.array([c["epoch"] for c in checks], float) + (j - 1) * 0.6      # small offsets: bars stay apart
-        k_n = np.array([c["lifts"][obj] for c in checks], float)
-        lo_hi = np.array([c["interval"][obj] for c in checks])
-        p = k_n[:, 0] / k_n[:, 1]
-        ax.errorbar(ep, 100 * p, yerr=100 * np.abs(lo_hi.T - p), marker="o", capsize=2, label=C.display_name(obj))
-    if kept is not None:
-        ax.axvline(kept, color="grey", ls=":", lw=1, label=f"kept (epoch {kept})")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("rollout check success (%)")
-    ax.set_ylim(-5, 105)
-    ax.set_title(f"{run_dir.name}: {checks[0]['lifts'][obj][1]} rollouts per object, 95% Wilson", fontsize=8)
-    ax.legend(fontsize=7)
-    C.save_figure_atomic(fig, run_dir / "checks.png")
-
-
 def main():
     # 1. settings and seeding
     args = parse_args()
     image = args.encoder in C.IMAGE_ENCODERS
     cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
            **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
-    for k in ("epochs", "eval_every", "eval_rollouts"):
+    for k in ("epochs", "eval_every", "eval_rollouts", "hidden"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
     names = training_objects(args)
@@ -265,7 +234,7 @@ def main():
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
     X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
-    Y = chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
+    Y = C.chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)
@@ -316,7 +285,7 @@ def main():
         log.append(entry)
         write_log(run_dir / "train_log.jsonl", log)
         if check:
-            write_check_curve(run_dir, log, best["epoch"])
+            C.write_check_curve(run_dir, log, best["epoch"])
         bar.set_postfix(loss=f"{entry['loss']:.4f}", **({"success": entry["success"]} if check else {}))
 
     # 6. summary

@@ -6,7 +6,7 @@ object is lifted 10 cm (success) or the horizon ends. E environments run in lock
 control step makes ONE batched encoder call for all of them (the ViT dominates the cost); with
 --workers each env lives in its own process, so the E envs also step in parallel. Each
 seed is a policy trained with that seed (paper: 3 seeds); a method's table gives the per-object
-mean +- std over seeds, the train average and the out-of-distribution average, with the scripted
+mean +- std over seeds with the lifts k/n over all rollouts and their 95% Wilson interval, the train average and the out-of-distribution average, with the scripted
 expert's ceiling beside each object (results/expert_ceiling.json from `01_collect_demos.py
 --ceiling`). After the methods asked for, every method evaluated on the benchmark so far is
 compared: paper Tables I-II (best bold, second italic), Table III (ablations minus DVK-MLP),
@@ -19,6 +19,7 @@ Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objec
     python 05_evaluate.py --preset cpu --methods scratch-mlp scratch-rnn cls-mlp clsgem-mlp
     python 05_evaluate.py --preset paper --benchmark intra          # folds 0..3: runs/intra<k>_dvk-mlp_s<seed>
     python 05_evaluate.py --expert --objects "Mug D" --rollouts 50  # the scripted expert through this harness
+    python 05_evaluate.py --methods state-mlp --no-test --rollouts 20  # BC's upper bound on the training objects
     python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
     python 05_evaluate.py --preset cpu --envs 8 --workers --pipeline  # envs in 8 processes, stepping in parallel
 
@@ -138,7 +139,7 @@ def evaluate_object(folder, args, cfg, policies, bar_desc):
                 else:
                     policy = C.make_live_policy(*policies[s], vit_cache)
                 t_loop = time.time()
-                rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded else 1, bar=bar,
+                rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"], record=0 if args.expert or recorded or not render else 1, bar=bar,
                                     pipeline=args.pipeline)
                 loop_s += time.time() - t_loop
                 recorded = recorded or (rs[0] if rs[0].frames else None)

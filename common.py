@@ -2004,6 +2004,45 @@ class BCPolicy(nn.Module):
         return self.head.act(self.inputs(obs, proprio), state)
 
 
+def chunk_targets(Y, starts, K: int) -> torch.Tensor:
+    """T x 4 actions -> T x K x 4: each frame's next K actions inside its episode (the last one
+    repeated past the episode's end)."""
+    if K == 1:
+        return Y
+    idx = torch.arange(len(Y))[:, None] + torch.arange(K)                          # T x K
+    ends = torch.as_tensor(np.repeat(starts[1:], np.diff(starts)) - 1)            # T: last frame of its episode
+    return Y[torch.minimum(idx, ends[:, None])]
+
+
+def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
+    """checks.json (per check: epoch, lifts k/n per object, Wilson interval) and checks.png
+    (success vs epoch per training object, 95% intervals, the kept epoch marked)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    checks = [dict(epoch=e["epoch"], loss=e["loss"], lifts=e["lifts"],
+                   interval={o: wilson(*kn) for o, kn in e["lifts"].items()}) for e in log if "lifts" in e]
+    save_json_atomic(run_dir / "checks.json", dict(kept_epoch=kept, checks=checks))
+    if not checks:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for j, obj in enumerate(checks[0]["lifts"]):
+        ep = np.array([c["epoch"] for c in checks], float) + (j - 1) * 0.6      # small offsets: bars stay apart
+        k_n = np.array([c["lifts"][obj] for c in checks], float)
+        lo_hi = np.array([c["interval"][obj] for c in checks])
+        p = k_n[:, 0] / k_n[:, 1]
+        ax.errorbar(ep, 100 * p, yerr=100 * np.abs(lo_hi.T - p), marker="o", capsize=2, label=display_name(obj))
+    if kept is not None:
+        ax.axvline(kept, color="grey", ls=":", lw=1, label=f"kept (epoch {kept})")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("rollout check success (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(f"{run_dir.name}: {checks[0]['lifts'][obj][1]} rollouts per object, 95% Wilson", fontsize=8)
+    ax.legend(fontsize=7)
+    save_figure_atomic(fig, run_dir / "checks.png")
+
+
 def save_policy(path: Path, model: BCPolicy, meta: dict) -> None:
     """weights + spec + meta (in_dim, references m x 384, backbone, vit_image_size,
     camera_image_size, config, ...) in one torch file, written atomically."""
@@ -2213,7 +2252,7 @@ class KeypointCensus:
     def __init__(self, inner, vit: ViTStateEncoder, grid: int, every: int = 5):
         self.inner, self.vit, self.grid, self.every = inner, vit, grid, every
         self.counts = np.zeros((len(vit.references), len(SEG_CLASSES)), np.int64)
-        self.envs, self.t, self.classes = {}, {}, {}
+        self.envs, self.t, self.classes, self.example = {}, {}, {}, None   # example: (frame, m x 2, m classes)
 
     def reset(self, slot, env, yaw):
         self.envs[slot], self.t[slot] = env, 0
@@ -2230,8 +2269,11 @@ class KeypointCensus:
             for j, k in zip(due, kps):
                 env = self.envs[slots[j]]
                 cls = self.classes.setdefault(id(env), geom_classes(env))
-                seg = segment(env, image_from_obs(obs_list[j]).shape[0], cls)
-                self.counts[np.arange(len(k)), keypoint_classes(seg, k, self.grid)] += 1
+                frame = image_from_obs(obs_list[j])
+                on = keypoint_classes(segment(env, frame.shape[0], cls), k, self.grid)      # m
+                self.counts[np.arange(len(k)), on] += 1
+                if self.example is None and self.t[slots[j]] >= 6 * self.every:           # on the approach
+                    self.example = (frame, np.asarray(k), on)
         for i in slots:
             self.t[i] += 1
         return a, kp

@@ -53,7 +53,7 @@ def test_object_state_reads_yaw_xy_and_which_object():
 
 def test_chunk_targets_stay_inside_their_episode():
     Y = torch.arange(5, dtype=torch.float32)[:, None].repeat(1, 4)               # frames 0..4, episodes [0,3), [3,5)
-    Yc = stage(4).chunk_targets(Y, np.array([0, 3, 5]), 3)
+    Yc = C.chunk_targets(Y, np.array([0, 3, 5]), 3)
     assert Yc[:, :, 0].tolist() == [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
 
 
@@ -111,7 +111,7 @@ def test_state_mlp_trained_on_four_mug_demos_lifts_in_the_closed_loop(tmp_path):
     demos, runs = tmp_path / "demos", tmp_path / "runs"
     run("01_collect_demos.py", "--objects", "Mug D", "--demos", 4, "--image-size", 32, "--out", demos)
     run("04_train_bc.py", "--preset", "cpu", "--encoder", "state", "--objects", "Mug D", "--demos", demos,
-        "--runs", runs, "--epochs", 15, "--eval-rollouts", 0)
+        "--runs", runs, "--epochs", 20, "--hidden", 256, 256, "--eval-rollouts", 0)
     model, meta = C.load_policy(runs / "inter_state-mlp_s0" / "policy.pt", "04")
     yaws = [math.degrees(y) % 360 for y in np.load(demos / "Room_Essentials_Mug_White_Yellow.npz")["yaw"]]
     envs = [C.make_env("Mug D", render=False, seed=i) for i in range(2)]
@@ -180,3 +180,15 @@ def test_segmentation_names_what_lies_under_known_points():
         assert share.sum() == pytest.approx(1.0) and 0.01 < share[0] < 0.2 and share[3] > 0.3   # mug small, table large
     finally:
         env.close()
+
+
+def test_rollout_checks_are_saved_and_drawn(chain):
+    """The tiny run's one check: lifts k/n per training object with its Wilson interval in
+    checks.json, at yaws half a step off 05's, and the curve drawn in checks.png."""
+    run_dir = chain["runs"] / "inter_dvk-mlp_s0"
+    checks = __import__("json").loads((run_dir / "checks.json").read_text())
+    assert checks["kept_epoch"] == 20 and [c["epoch"] for c in checks["checks"]] == [20]
+    for obj, (k, n) in checks["checks"][0]["lifts"].items():
+        assert n == 1 and k in (0, 1) and checks["checks"][0]["interval"][obj] == pytest.approx(list(C.wilson(k, n)))
+    assert (run_dir / "checks.png").stat().st_size > 5000
+    assert stage(4).check_yaws(10, 0) == [18.0 + 36 * i for i in range(10)]      # 05 rolls out at 0, 36, ...
