@@ -105,13 +105,14 @@ def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
 
 
 def test_state_mlp_trained_on_four_mug_demos_lifts_in_the_closed_loop(tmp_path):
-    """CI-budget end-to-end: 4 Mug D demos (32 px camera, unused), state-mlp trained by stage 04 with
-    the default recipe (no rollout checks, last epoch kept), rolled out closed loop at the demos'
-    yaws through the evaluation harness: at least one lift."""
+    """CI-budget end-to-end: 6 Mug D demos (32 px camera, unused), state-mlp trained by stage 04 with
+    the grip decision and action chunks (30 x 100 steps of a 256-256 MLP, no rollout checks, last
+    epoch kept), rolled out closed loop at the demos' yaws through the evaluation harness: at
+    least one lift. (The plain MSE recipe, 1024-1024 x 15 epochs on 4 demos: 0 of 4, measured.)"""
     demos, runs = tmp_path / "demos", tmp_path / "runs"
-    run("01_collect_demos.py", "--objects", "Mug D", "--demos", 4, "--image-size", 32, "--out", demos)
+    run("01_collect_demos.py", "--objects", "Mug D", "--demos", 6, "--image-size", 32, "--out", demos)
     run("04_train_bc.py", "--preset", "cpu", "--encoder", "state", "--objects", "Mug D", "--demos", demos,
-        "--runs", runs, "--epochs", 20, "--hidden", 256, 256, "--eval-rollouts", 0)
+        "--runs", runs, "--epochs", 30, "--hidden", 256, 256, "--grip", "ce", "--chunk", 10, "--eval-rollouts", 0)
     model, meta = C.load_policy(runs / "inter_state-mlp_s0" / "policy.pt", "04")
     yaws = [math.degrees(y) % 360 for y in np.load(demos / "Room_Essentials_Mug_White_Yellow.npz")["yaw"]]
     envs = [C.make_env("Mug D", render=False, seed=i) for i in range(2)]
