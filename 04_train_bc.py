@@ -13,15 +13,20 @@ with Adam. One training loop serves every method = --encoder x --head (common.BC
               paper Table III; saved by stage 02 too); scratch (robomimic: ResNet-18 + spatial
               softmax (32 keypoints) + linear 64, random 76/84 crops, trained on the demo images);
               sl, dino, r3m (frozen pretrained ResNet-50 + spatial softmax), mvp, vc1, soup (frozen
-              MAE ViT-B/16 [CLS]) from local weight files (--weights; they cannot download here)
+              MAE ViT-B/16 [CLS]) from local weight files (--weights; they cannot download here);
+              state (state-mlp: the simulator's object yaw as sin/cos, its xy and a one-hot of the
+              training object, from the demos' object_pose: no vision, the upper bound of BC here)
     heads     mlp (eq. 3) or rnn (robomimic BC-RNN: LSTM 2 layers -> 5-mode GMM, NLL on windows of 10)
+    recipe    --grip ce (the grip as a 3-way open/hold/close decision) and --chunk K (K actions per
+              call, temporally ensembled in the loop); --grip mse --chunk 1 is the paper's MLP
 As in the paper (after robomimic) the policy is rolled out in the training environments every
-`eval_every` epochs and the checkpoint with the best success is kept (ties: the later one).
+`eval_every` epochs and the checkpoint with the best success is kept (ties: the later one); the
+checks use fixed yaws half a step off 05's, and their curve is saved (checks.json, checks.png).
 Presets (an epoch = `steps` gradient steps, robomimic's convention):
     paper  600 epochs x 500 steps, batch 16, lr 1e-4, MLP 1024-1024, rollouts every 20 epochs:
            10 per training object (yaws evenly over 360 deg), horizon 200; RNN 2 x 1000
     cpu    100 epochs x 100 steps, batch 64, lr 1e-3, MLP 1024-1024, every 20 epochs:
-           3 rollouts per training object, horizon 200. Image encoders: 40 epochs x 50 steps of
+           10 rollouts per training object, horizon 200. Image encoders: 40 epochs x 50 steps of
            batch 32, every 10 epochs; RNN: 2 x 400, 4 sequences x 25 steps per epoch
     tiny   20 epochs x 25 steps, batch 64, lr 1e-3, MLP 256-256, one check after the last epoch:
            1 rollout per training object, horizon 30 (a smoke test of the mechanics: nothing lifts
@@ -35,10 +40,12 @@ Presets (an epoch = `steps` gradient steps, robomimic's convention):
     python 04_train_bc.py --preset cpu --encoder r3m --weights ~/r3m_50/model.pt
     python 04_train_bc.py --preset paper --benchmark intra --fold 0      # features/references_intra0.npz (03 --fold 0)
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
+    python 04_train_bc.py --preset cpu --encoder state --grip ce --chunk 10  # state-mlp (needs no 02/03)
 
 Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
 size, camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
-per epoch: loss; and success where rolled out). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
+per epoch: loss; and success where rolled out), runs/<name>/checks.json + checks.png (the
+rollout checks: lifts k/n per object, 95% Wilson interval, vs epoch). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
 with <method> = <encoder>-<head> (dvk-mlp, scratch-rnn, clsgem-mlp, dvk-mlp-M25m12, ...).
 """
 from __future__ import annotations
@@ -56,7 +63,7 @@ import common as C
 TRAIN = {  # paper Sec. V "Evaluation" (600 epochs, roll out every 20) and robomimic's BC defaults
     "paper": dict(epochs=600, steps=500, batch=16, lr=1e-4, hidden=(1024, 1024), eval_every=20, eval_rollouts=10,
                   horizon=C.HORIZON),
-    "cpu": dict(epochs=100, steps=100, batch=64, lr=1e-3, hidden=(1024, 1024), eval_every=20, eval_rollouts=3,
+    "cpu": dict(epochs=100, steps=100, batch=64, lr=1e-3, hidden=(1024, 1024), eval_every=20, eval_rollouts=10,
                 horizon=C.HORIZON),
     "tiny": dict(epochs=20, steps=25, batch=64, lr=1e-3, hidden=(256, 256), eval_every=20, eval_rollouts=1,
                  horizon=30),
@@ -87,7 +94,12 @@ def parse_args():
     p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), "
                    "cls / cls_gem (Table III), scratch (ResNet-18 + spatial softmax), sl/dino/r3m/mvp/vc1/soup (pretrained)")
     p.add_argument("--head", choices=list(C.HEADS), default="mlp", help="policy head: mlp (eq. 3) or rnn (LSTM + GMM)")
+    p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
+                   "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
+    p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
+                   "temporally ensembled in the loop); 1 = one action (the paper's)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
+    p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
@@ -120,10 +132,15 @@ def load_references(path: Path, args) -> dict:
     return refs
 
 
-def visual_state(name, folder, demo, args, refs, resize):
+def visual_state(name, folder, demo, args, refs, resize, train_folders):
     """The visual part of the dataset for one object: the frozen-ViT state from stage 02's saved
-    features (dvk: K(I), cls, cls_gem; never the ViT again), or the demo images resized for an
-    image encoder (T x 84 x 84 x 3 uint8)."""
+    features (dvk: K(I), cls, cls_gem; never the ViT again), the demo images resized for an
+    image encoder (T x 84 x 84 x 3 uint8), or state-mlp's object pose state (T x (4 + n_train))."""
+    if args.encoder in C.PRIVILEGED_STATES:
+        if "object_pose" not in demo:
+            raise C.DVKError(f"{args.demos / folder}.npz has no per-frame object_pose (collected before state-mlp "
+                             f"existed); recollect it: python 01_collect_demos.py --objects \"{name}\" --force")
+        return C.object_state(demo["object_pose"], folder, train_folders)          # T x (4 + n)
     if resize:
         return C.resize_images(demo["images"], resize)                           # T x S x S x 3
     feat = C.load_npz(args.features / f"{folder}.npz", C.command("02_extract_features.py", args.preset, [name],
@@ -139,6 +156,7 @@ def visual_state(name, folder, demo, args, refs, resize):
         redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
         raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature frames; "
                          f"rerun {redo}")
+    args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
     return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
 
 
@@ -149,7 +167,7 @@ def build_dataset(names, args, refs, resize):
     for name in names:
         folder = C.folder_name(name)
         demo = C.load_demos(args.demos, name, args.preset)                        # npz or robomimic HDF5
-        obs.append(visual_state(name, folder, demo, args, refs, resize))
+        obs.append(visual_state(name, folder, demo, args, refs, resize, [C.folder_name(n) for n in names]))
         proprio.append(torch.as_tensor(demo["proprio"], dtype=torch.float32))   # T x 9
         actions.append(torch.as_tensor(demo["actions"], dtype=torch.float32))   # T x 4
         starts += [starts[-1] + int(t) for t in demo["episode_starts"][1:]]
@@ -172,17 +190,23 @@ def minibatch_index(starts, batch, seq_len, gen) -> torch.Tensor:
     return pick[:, None] + torch.arange(seq_len)                                  # B x L
 
 
+def check_yaws(n: int, seed: int) -> list[float]:
+    """The rollout check's n fixed yaws per object: evenly over 360 deg, shifted by half a step
+    (+ 7 deg per seed) so that they never coincide with 05's evaluation yaws 0, 360/n, ..."""
+    return [(y + 180.0 / n + 7.0 * seed) % 360 for y in C.even_yaws(n)]
+
+
 def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
-    """Success rate of the current weights in the training environments (yaws evenly over 360 deg,
-    shifted by the seed so checks and the final evaluation do not share yaws)."""
+    """Lifts of the current weights in the training environments at check_yaws:
+    (mean success, {object: success}, {object: [k, n]})."""
     model.eval()
-    policy, results = C.make_live_policy(model, meta, vit_cache), {}
+    policy, rates, counts = C.make_live_policy(model, meta, vit_cache), {}, {}
     for name, envs in envs_by_object.items():
-        yaws = [(y + 7.0 * seed) % 360 for y in C.even_yaws(cfg["eval_rollouts"])]
-        rs = C.run_lockstep(envs, policy, yaws, cfg["horizon"])
-        results[name] = float(np.mean([r.success for r in rs]))
+        rs = C.run_lockstep(envs, policy, check_yaws(cfg["eval_rollouts"], seed), cfg["horizon"])
+        counts[name] = [int(sum(r.success for r in rs)), len(rs)]
+        rates[name] = counts[name][0] / len(rs)
     model.train()
-    return float(np.mean(list(results.values()))), results
+    return float(np.mean(list(rates.values()))), rates, counts
 
 
 def main():
@@ -191,13 +215,15 @@ def main():
     image = args.encoder in C.IMAGE_ENCODERS
     cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
            **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
-    for k in ("epochs", "eval_every", "eval_rollouts"):
+    for k in ("epochs", "eval_every", "eval_rollouts", "hidden"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
     names = C.demo_objects(args.demos, args.objects) or training_objects(args)   # an .hdf5: its object
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold)
-    refs = load_references(args.references, args)
+    privileged = args.encoder in C.PRIVILEGED_STATES                 # state-mlp: no references needed
+    refs = {"reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0,
+            "grid": 0} if privileged else load_references(args.references, args)
     clustered_on = list(refs["objects"]) if "objects" in refs else []
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
     if held_out:                    # the test mug's own frames chose the references: a leak
@@ -211,11 +237,13 @@ def main():
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
+                grip=args.grip, chunk=args.chunk,
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
     X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
     run_dir = C.ensure_writable_dir(args.runs / name)          # after the inputs are checked: no empty run folder
+    Y = C.chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)
@@ -227,7 +255,7 @@ def main():
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
-                camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
+                vit_dtype=getattr(args, "vit_dtype", "bf16"), camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 
@@ -235,7 +263,7 @@ def main():
     envs_by_object, vit_cache = {}, {}
     if cfg["eval_rollouts"] > 0:
         n_env = max(1, min(args.envs, cfg["eval_rollouts"]))
-        envs_by_object = {n: [C.make_env(n, camera_size, render=True, seed=args.seed + i) for i in range(n_env)]
+        envs_by_object = {n: [C.make_env(n, camera_size, render=not privileged, seed=args.seed + i) for i in range(n_env)]
                           for n in names}
 
     # 5. training loop: eq. 3 (MSE) or the GMM's NLL; every eval_every epochs a rollout check, keep the best
@@ -256,8 +284,8 @@ def main():
             raise C.DVKError(f"the loss became {entry['loss']} at epoch {epoch}; lower the learning rate")
         check = envs_by_object and (epoch % cfg["eval_every"] == 0 or epoch == cfg["epochs"])
         if check:
-            entry["success"], entry["success_per_object"] = rollout_check(model, meta, vit_cache, envs_by_object,
-                                                                          cfg, args.seed)
+            entry["success"], entry["success_per_object"], entry["lifts"] = rollout_check(
+                model, meta, vit_cache, envs_by_object, cfg, args.seed)
         last_unchecked = not envs_by_object and epoch == cfg["epochs"]           # no rollouts: keep the last
         # >=: on a tie the later, longer-trained checkpoint wins
         if last_unchecked or check and (best is None or entry["success"] >= best["success"]):
@@ -265,6 +293,8 @@ def main():
             C.save_policy(run_dir / "policy.pt", model, {**meta, "epoch": epoch, "selection": entry})
         log.append(entry)
         write_log(run_dir / "train_log.jsonl", log)
+        if check:
+            C.write_check_curve(run_dir, log, best["epoch"])
         bar.set_postfix(loss=f"{entry['loss']:.4f}", **({"success": entry["success"]} if check else {}))
 
     # 6. summary
