@@ -1,22 +1,28 @@
 """Stage 01 - expert demonstrations for the grasp-and-lift benchmark (paper Sec. V "Demonstrations").
 
 The paper collects 60 spacemouse demonstrations per training object. Here a privileged scripted
-expert (common.ScriptedExpert) grasps each object by its handle: the object's yaw is drawn
-uniformly over 360 deg, the expert plans a handle grasp for that yaw from the object's geometry,
-and only successful episodes are kept (so demos concentrate on the yaws a fixed-yaw gripper can
-grasp; DESIGN.md). Each episode records the camera image, the proprioception and the action.
+expert (common.ScriptedExpert) plans a top-down pinch from the object's collision geometry alone
+(any GSO folder): the object's yaw is drawn uniformly over 360 deg, the expert ranks the pinches
+of the whole object by one rule (common.GRASP_RULE: in line with the centre of mass, away from a
+handle; on a mug the rim, one finger inside the cup), rehearses them with the camera off until
+one lifts the object (turning the object with the closed gripper first where none does), and
+only that episode is replayed on camera and recorded. Each episode records the camera image,
+the proprioception, the action and the object's pose.
 
     python 01_collect_demos.py --preset tiny                  # CI smoke run: 2 objects x 2 demos
     python 01_collect_demos.py --preset paper                 # 6 training objects x 60 demos
     python 01_collect_demos.py --objects "Mug D" Pan --demos 10
     python 01_collect_demos.py --ceiling --objects "Mug A" Pan  # expert success over 50 even yaws
+    python 01_collect_demos.py --ceiling --objects all         # every object under DVK_ASSETS (resumable)
 
 Writes demos/<folder>.npz:
     images        uint8   T x H x W x 3   camera frames, upright
     proprio       float32 T x 9           eef pos (3), eef quat (4), gripper qpos (2)
     actions       float32 T x 4           OSC_POSITION (dx, dy, dz, grip) in [-1, 1]
+    object_pose   float32 T x 7           object position xyz + quaternion wxyz (privileged state)
     episode_starts int64  E + 1           frame offsets: episode e is [starts[e], starts[e+1])
     yaw, xy, grasp_point, grasp_level     per episode: placement and the expert's grasp
+    grasp_kind    str     E               rim / handle / body (common.GRASP_KINDS)
     seed, image_size, camera, object, control_hz
 and demos/<folder>_contact.png, a contact sheet of demo frames. --ceiling writes
 results/expert_ceiling.json instead: the benchmark's ceiling, printed beside every result.
@@ -36,12 +42,12 @@ import common as C
 def parse_args():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(C.PRESETS), default="cpu", help="named size of the run")
-    p.add_argument("--objects", nargs="+", help="paper names (\"Mug D\") or GSO folder names; default: the preset's")
+    p.add_argument("--objects", nargs="+", help="paper names (\"Mug D\") or GSO folder names, or 'all' (every folder under DVK_ASSETS); default: the preset's")
     p.add_argument("--demos", type=int, help="successful demonstrations per object; default: the preset's")
     p.add_argument("--image-size", type=int, help="square camera resolution in pixels; default: the preset's")
     p.add_argument("--out", type=Path, default=Path("demos"), help="output folder for <object>.npz")
     p.add_argument("--seed", type=int, default=0, help="seed of yaws, placements and expert noise")
-    p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists")
+    p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists (with --ceiling: remeasure objects already in the JSON)")
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
     p.add_argument("--results", type=Path, default=Path("results"), help="where --ceiling writes its JSON")
@@ -49,54 +55,74 @@ def parse_args():
 
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar):
-    """Run expert episodes on one object until n_demos succeed; return arrays for the .npz."""
+    """Run expert episodes on one object until n_demos succeed; return arrays for the .npz.
+    Each attempt is rehearsed with the camera off (the expert tries its ranked pinches until one
+    lifts); only the pinch that lifted is replayed with the camera on and recorded. MuJoCo is
+    deterministic, so the replay must repeat the rehearsal's actions exactly (checked)."""
     rng = np.random.default_rng(seed)
     env = C.make_env(name, image_size=image_size, render=True, seed=seed)
     expert = C.ScriptedExpert(env, rng, noise=True, tries=3)
-    images, proprio, actions, starts = [], [], [], [0]
-    episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": []}
-    attempts, render_s, t0 = 0, 0.0, time.time()
+    images, proprio, actions, poses, starts = [], [], [], [], [0]
+    episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": [], "grasp_kind": []}
+    attempts, t0 = 0, time.time()
     while len(starts) - 1 < n_demos and attempts < max_attempts:
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
         xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
-        ep_img, ep_pro, ep_act = [], [], []
+        rehearsal = []
+        plan, _ = expert.plan(yaw, xy, rehearsal=rehearsal)      # camera off
+        if plan is None:
+            continue
+        ep_img, ep_pro, ep_act, ep_pose = [], [], [], []
 
         def record(obs, action):
             ep_img.append(C.image_from_obs(obs))
             ep_pro.append(C.proprio_from_obs(obs))
             ep_act.append(action)
+            ep_pose.append(np.concatenate(env.object_pose()).astype(np.float32))   # xyz + quat wxyz
 
-        plan, recorded = expert.plan(yaw, xy, live=record)        # first try live, then rehearsals
-        if plan is None:
-            continue
-        if not recorded:                                         # a rehearsal lifted it: replay on camera
-            for frames in (ep_img, ep_pro, ep_act):
-                frames.clear()
-            if not expert.run(env.reset(), plan, live=record):
-                continue
+        if not expert.run(env.reset(), plan, live=record) or not np.array_equal(np.stack(ep_act), np.stack(rehearsal)):
+            raise C.DVKError(f"the camera replay of a rehearsed {name!r} episode (yaw {np.degrees(yaw):.1f} deg) "
+                             "differs from its rehearsal; the simulation is not deterministic here")
         images += ep_img
         proprio += ep_pro
         actions += ep_act
+        poses += ep_pose
         starts.append(len(images))
-        for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level)):
+        for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level, plan.grasp.kind)):
             episodes[k].append(v)
         bar.update(1)
         bar.set_postfix(attempts=attempts, frames=len(images))
-    render_s = time_one_render(env, image_size)
+    seconds = time.time() - t0
+    render_s, step_s = time_one_render(env, image_size), time_one_step(env)
     env.close()
-    stats = dict(attempts=attempts, successes=len(starts) - 1, frames=len(images), seconds=time.time() - t0,
-                 render_ms=1000 * render_s)
+    kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
+    stats = dict(attempts=attempts, successes=len(starts) - 1, frames=len(images), seconds=seconds,
+                 render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds)
     if stats["successes"] == 0:
         raise C.DVKError(f"the expert lifted {name!r} in none of {attempts} attempts; nothing was written")
     arrays = dict(
         images=np.stack(images).astype(np.uint8), proprio=np.stack(proprio), actions=np.stack(actions),
-        episode_starts=np.asarray(starts, dtype=np.int64),
+        object_pose=np.stack(poses), episode_starts=np.asarray(starts, dtype=np.int64),
         yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
+        grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_),
         seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
         control_hz=np.int64(C.CONTROL_HZ), camera=np.str_(json.dumps(C.camera_spec())))
     return arrays, stats
+
+
+def time_one_step(env, repeats: int = 20) -> float:
+    """Seconds for one env step with the camera off (physics + controller + observables)."""
+    C.set_camera(env, False)
+    env.set_next_placement(0.0)
+    env.reset()
+    hold = np.zeros(4, dtype=np.float32)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        env.step(hold)
+    C.set_camera(env, True)
+    return (time.perf_counter() - t) / repeats
 
 
 def time_one_render(env, image_size: int, repeats: int = 10) -> float:
@@ -123,23 +149,42 @@ def contact_sheet(arrays: dict, path: Path, episodes: int = 4, per_episode: int 
     tmp.replace(path)
 
 
-def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int) -> None:
-    """Expert success over n_yaws evenly spaced yaws per object (no noise): the best a policy
-    trained on these demos can expect; 05_evaluate.py prints it beside every result."""
+def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int, force: bool = False) -> None:
+    """Expert success over n_yaws evenly spaced yaws per object (no noise, up to 6 rehearsed
+    pinches per yaw): the best a policy trained on these demos can expect; 05_evaluate.py prints it
+    beside every result. Resumable: objects already in the JSON (same yaw count) are skipped
+    unless force. An object without any pinch gets rate 0 and the reason."""
     path = out_dir / "expert_ceiling.json"
     table = json.loads(path.read_text()) if path.exists() else {}
+    yaws = np.arange(n_yaws) * 360.0 / n_yaws
     for name in names:
+        folder = C.resolve_object(name).name
+        if not force and len(table.get(folder, {}).get("yaws_deg", [])) == n_yaws:
+            print(f"{C.display_name(folder):>12}: in {path} already, skipping (pass --force to remeasure)")
+            continue
         env = C.make_env(name, render=False, seed=seed)
-        expert = C.ScriptedExpert(env, np.random.default_rng(seed), noise=False, tries=6)
-        yaws = np.arange(n_yaws) * 360.0 / n_yaws
-        t0 = time.time()
-        success = [expert.plan(np.radians(y))[0] is not None for y in C.progress(yaws, desc=C.display_name(env.geometry.folder))]
+        t0, kinds, reason = time.time(), [], None
+        try:
+            expert = C.ScriptedExpert(env, np.random.default_rng(seed), noise=False, tries=6)
+        except C.DVKError as e:
+            expert, reason = None, str(e)
+        for y in C.progress(yaws, desc=C.display_name(folder)):
+            plan = expert.plan(np.radians(y))[0] if expert is not None else None
+            kinds.append(plan.grasp.kind if plan is not None else None)
         env.close()
-        table[env.geometry.folder] = dict(name=C.display_name(env.geometry.folder), yaws_deg=yaws.tolist(),
-                                          success=[bool(s) for s in success], rate=float(np.mean(success)),
-                                          failed_yaws_deg=[float(y) for y, s in zip(yaws, success) if not s])
-        print(f"{C.display_name(env.geometry.folder):>12}: expert lifts it at {np.mean(success):.0%} of {n_yaws} yaws "
-              f"({time.time() - t0:.0f} s); fails at {table[env.geometry.folder]['failed_yaws_deg']}")
+        success = [k is not None for k in kinds]
+        entry = dict(name=C.display_name(folder), yaws_deg=yaws.tolist(), success=success,
+                     rate=float(np.mean(success)), grasp_kind=kinds,
+                     failed_yaws_deg=[float(y) for y, s in zip(yaws, success) if not s],
+                     grasp_rule=C.GRASP_RULE, seconds=round(time.time() - t0, 1))
+        if reason is not None:
+            entry["reason"] = reason
+        table = json.loads(path.read_text()) if path.exists() else {}   # another sweep may have added objects
+        table[folder] = entry
+        mix = {k: kinds.count(k) for k in C.GRASP_KINDS if k in kinds}
+        print(f"{C.display_name(folder):>12}: expert lifts it at {np.mean(success):.0%} of {n_yaws} yaws "
+              f"({time.time() - t0:.0f} s; pinches {mix}); fails at {entry['failed_yaws_deg']}"
+              + (f"; {reason}" if reason else ""), flush=True)
         C.save_json_atomic(path, table)          # after each object: an interrupted sweep keeps the rest
     print(f"wrote {path}")
 
@@ -148,10 +193,13 @@ def main():
     args = parse_args()
     preset = C.PRESETS[args.preset]
     names = args.objects or preset["objects"]
+    if names == ["all"]:                       # every folder under DVK_ASSETS, the training objects first
+        train = [C.resolve_object(n).name for n in C.TRAINING_OBJECTS]
+        names = train + [f for f in C.available_folders() if f not in train]
     folders = [C.resolve_object(n).name for n in names]         # unknown names fail here, before any work
     if args.ceiling:
         C.ensure_writable_dir(args.results)
-        measure_ceiling(names, args.ceiling_yaws, args.results, args.seed)
+        measure_ceiling(names, args.ceiling_yaws, args.results, args.seed, args.force)
         return
     out = C.ensure_writable_dir(args.out)
     n_demos = args.demos or preset["demos"]
@@ -172,7 +220,8 @@ def main():
     for name, s in summary:
         print(f"{name:>12}: {s['attempts']} attempts, {s['successes']} successes, {s['frames']} frames, "
               f"{s['seconds']:.0f} s ({1000 * s['seconds'] / max(s['frames'], 1):.0f} ms/frame; "
-              f"one {image_size}px render {s['render_ms']:.0f} ms)")
+              f"one {image_size}px render {s['render_ms']:.0f} ms + one step {s['step_ms']:.0f} ms); pinches "
+              + ", ".join(f"{k} {n}" for k, n in s["kinds"].items()))
 
 
 if __name__ == "__main__":

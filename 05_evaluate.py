@@ -163,7 +163,7 @@ def ceiling_cell(folder: str, ceiling: dict) -> str:
     if folder in ceiling:
         c = ceiling[folder]
         return f"{100 * c['rate']:.1f} ({len(c['yaws_deg'])} yaws)"
-    return "not measured" if folder in C.GRASP_HANDLES else "n/a (no expert grasp)"
+    return "not measured"
 
 
 def fmt(rates) -> str:

@@ -617,22 +617,23 @@ def image_from_obs(obs: dict) -> np.ndarray:
 # Scripted expert (stands in for the paper's spacemouse teleoperation, Sec. V "Demonstrations")
 # ---------------------------------------------------------------------------------------------
 # The gripper cannot rotate under OSC_POSITION: its fingers always close along world y. So the
-# expert picks, per object yaw, a point on the handle where the solid between the fingers is thin
-# enough, the fingers' descent and closing corridors are free, and the palm clears the object
-# (DESIGN.md "Grasping with a fixed-yaw gripper"). It also picks how far to open the gripper: a
-# narrow opening lets one finger slip into a handle loop where a wide one would land on the mug.
-
-# Handle region per training object, in the object's recentred frame (m): sign of the handle's
-# side along the object x axis and the |x| beyond which the handle starts (from the hull voxels).
-GRASP_HANDLES = {
-    "ACE_Coffee_Mug_Kristen_16_oz_cup": (+1, 0.038),
-    "Cole_Hardware_Mug_Classic_Blue": (+1, 0.050),
-    "Threshold_Porcelain_Coffee_Mug_All_Over_Bead_White": (-1, 0.040),
-    "Room_Essentials_Mug_White_Yellow": (+1, 0.040),
-    "Chefmate_8_Frypan": (+1, 0.070),
-    "Craftsman_Grip_Screwdriver_Phillips_Cushion": (+1, 0.020),
-}
-VOXEL_M = 0.0025                 # voxel side for the grasp search (DESIGN.md: 2.5 mm)
+# expert searches the whole object, at the object's yaw, for a top-down pinch: a place where the
+# solid between the finger pads is thin enough, the fingers' descent and closing corridors are
+# free (a finger may go down inside an open cavity: a mug's or a pan's wall is a pinch) and the
+# hand clears the object. No per-object table: any folder of convex collision pieces works.
+#
+# One rule ranks the pinches (GRASP_RULE): the centre of mass must hang in the closing plane,
+# because the pads resist a turn about the closing axis (friction of two small patches) far
+# worse than a turn about any other axis (the pads' whole width pushes back). So: the pinch
+# nearest the centre of mass along x (5 mm steps); then on the side of the centre of mass away
+# from the bounding-box centre (away from a handle); then as high as the pads still lie fully
+# on the solid; then the thinnest. On a mug this is the rim wall on the side away from the
+# handle at every yaw; on the pan the rim of the pan; on a tool its cross-section at the centre
+# of mass, else the thinnest part nearest to it.
+GRASP_RULE = ("nearest the centre of mass along x, on the side away from the bounding-box centre, "
+              "highest with the pads fully on the solid, thinnest")
+VOXEL_M = 0.0025                 # voxel side for the grasp search (2.5 mm)
+MAX_VOXELS = 150_000             # larger objects get coarser voxels
 # Panda gripper collision geometry relative to the eef site, measured from the MJCF meshes
 # (x along the pads' width, y the closing axis, z up); used to check a grasp before trying it.
 PAD_X, PAD_Z = (-0.0095, 0.0085), (-0.0055, 0.0125)   # finger pad window that squeezes the solid
@@ -642,7 +643,12 @@ FINGER_HIGH = (0.024, 0.080, 0.012)   # upper finger up to the hand
 HAND_X = (-0.046, 0.023)
 HAND_CENTRE = (0.080, 0.082)     # |y| <= 0.080: the hand's bottom is 8.2 cm above the eef ...
 HAND_ENDS = (0.106, 0.027)       # ... and its ends (0.080 < |y| <= 0.106) reach down to 2.7 cm
-GRIP_LEVELS = np.round(np.arange(-1.0, 0.41, 0.2), 2)   # robosuite gripper command levels (speed 0.2)
+# robosuite's gripper command integrates sign(grip) at 0.2 per step from 0 (gap 3.9 cm). The
+# expert only holds a command: 0 until it closes (half open) or -1 (fully open, 7.9 cm), then +1.
+GRIP_LEVELS = (0.0, -1.0)
+LIFT_GOAL_M = 0.25               # lift the hand this far: a pinched rim lets the object hang tilted
+TURNS = tuple(math.radians(a) for a in (60, -60, 85, -85))   # tried when no pinch lifts the object as it lies
+GRASP_KINDS = ("rim", "handle", "body")   # a finger inside a cavity / a part away from the mass / the rest
 
 
 def grip_gap(level: float) -> float:
@@ -659,7 +665,9 @@ def voxelize(geom: ObjectGeometry, res: float = VOXEL_M) -> np.ndarray:
     inside = np.zeros(len(pts), dtype=bool)
     for hull in geom.hulls:
         planes = _hull_planes(hull)
-        inside |= (pts @ planes[:, :3].T + planes[:, 3] <= 1e-6).all(1)
+        box = (pts >= hull.min(0) - res).all(1) & (pts <= hull.max(0) + res).all(1)   # cheap prefilter
+        idx = np.flatnonzero(box & ~inside)
+        inside[idx[(pts[idx] @ planes[:, :3].T + planes[:, 3] <= 1e-6).all(1)]] = True
     return pts[inside]
 
 
@@ -673,9 +681,11 @@ def _hull_planes(v: np.ndarray) -> np.ndarray:
 @dataclass
 class Grasp:
     point: np.ndarray      # 3, eef target in world axes, relative to the object's centre
-    level: float           # gripper opening command before closing
+    level: float           # gripper command held before closing (0 or -1)
     thickness: float       # solid between the pads along y (m)
     clearance: float       # spare gap between the open pads and that solid, per side (m)
+    kind: str = "body"     # one of GRASP_KINDS
+    key: tuple = ()        # its rank under GRASP_RULE (smaller first)
 
 
 def _gripper_hits(rel: np.ndarray, gap: float, a: float, b: float) -> bool:
@@ -699,46 +709,57 @@ def _gripper_hits(rel: np.ndarray, gap: float, a: float, b: float) -> bool:
     return bool((hand_x & (ay > HAND_CENTRE[0]) & (ay <= HAND_ENDS[0]) & (z >= HAND_ENDS[1])).any())
 
 
-def grasp_candidates(solid_obj: np.ndarray, handle: tuple[int, float], yaw: float,
-                     res: float = VOXEL_M) -> list[Grasp]:
-    """All feasible top-down grasps of the handle at this yaw, best first.
-    A candidate is a pad centre (x, z) on a 5 mm lattice over the handle voxels, the solid segment
-    [a, b] along y that the pads would squeeze there, and an opening level whose fingers and
-    closing sweep touch nothing else and whose hand clears the object."""
+def grasp_candidates(solid_obj: np.ndarray, yaw: float, res: float = VOXEL_M, levels=GRIP_LEVELS) -> list[Grasp]:
+    """All feasible top-down pinches of the whole object at this yaw, ranked by GRASP_RULE.
+    A candidate is a pad centre (x, z) on a 5 mm lattice over the object's voxels, one solid
+    segment [a, b] along y that the pads would squeeze there, and the narrowest held opening
+    whose fingers and closing sweep touch nothing else and whose hand clears the object."""
     c, s = math.cos(yaw), math.sin(yaw)
     R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     pts = solid_obj @ R.T                                   # P x 3, world axes, object-centred
-    side, start = handle
-    in_handle = side * solid_obj[:, 0] > start
-    bottom = solid_obj[:, 2].min() - res / 2
+    pts = pts[np.argsort(pts[:, 0])]
+    com = pts.mean(0)                                       # the mass is spread by volume
+    away = -1.0 if (pts[:, 1].max() + pts[:, 1].min()) / 2 > com[1] else 1.0
+    reach = 0.4 * float(np.linalg.norm(np.ptp(pts[:, :2], 0))) / 2
+    bottom = pts[:, 2].min() - res / 2
+    max_t = grip_gap(min(levels)) - 0.006
+    pad_layers = round((PAD_Z[1] - PAD_Z[0]) / res)
     out = []
-    keys = np.unique(np.round(pts[in_handle][:, [0, 2]] / (2 * res)).astype(int), axis=0)
+    keys = np.unique(np.round(pts[:, [0, 2]] / (2 * res)).astype(int), axis=0)
     for kx, kz in keys:
         x, z = kx * 2 * res, kz * 2 * res
         if z + FINGER_LOW[0] < bottom + 0.002:             # fingertips must stay above the table
             continue
-        win = ((pts[:, 0] - x >= PAD_X[0]) & (pts[:, 0] - x <= PAD_X[1])
-               & (pts[:, 2] - z >= PAD_Z[0]) & (pts[:, 2] - z <= PAD_Z[1]))
-        ys = np.unique(np.round(pts[win, 1] / res).astype(int))
-        for seg in np.split(ys, np.where(np.diff(ys) > 1)[0] + 1):
-            if len(seg) == 0:
-                continue
+        lo, hi = np.searchsorted(pts[:, 0], [x + HAND_X[0] - res, x + HAND_X[1] + res])
+        local = pts[lo:hi]
+        local = local[local[:, 2] >= z + FINGER_LOW[0] - res]     # what the gripper could touch
+        win = ((local[:, 0] - x >= PAD_X[0]) & (local[:, 0] - x <= PAD_X[1])
+               & (local[:, 2] - z >= PAD_Z[0]) & (local[:, 2] - z <= PAD_Z[1]))
+        ys = np.unique(np.round(local[win, 1] / res).astype(int))
+        segs = [g for g in np.split(ys, np.where(np.diff(ys) > 1)[0] + 1) if len(g)]
+        for seg in segs:
             a, b = seg[0] * res - res / 2, seg[-1] * res + res / 2
-            seg_pts = win & (pts[:, 1] >= a) & (pts[:, 1] <= b)
-            if not in_handle[seg_pts].all():                # handle only, not the body behind it
-                continue
             t, mid = b - a, (a + b) / 2
-            rel = pts - [x, mid, z]
-            for level in GRIP_LEVELS:
+            if t < 0.005 or t > max_t:
+                continue
+            rel = local - [x, mid, z]
+            for level in sorted(levels, reverse=True):          # narrowest opening first
                 gap = grip_gap(level)
-                if t < 0.005 or gap < t + 0.006:
+                if gap < t + 0.006 or _gripper_hits(rel, gap, a - mid, b - mid):
                     continue
-                if _gripper_hits(rel, gap, a - mid, b - mid):
-                    continue
-                out.append(Grasp(np.array([x, mid, z]), float(level), float(t), float((gap - t) / 2)))
-    # Best first: the thinnest solid (a bar the pads can squeeze), room for the fingers, low
-    # on the handle (the pads embrace more of it).
-    out.sort(key=lambda gr: (round(gr.thickness / res), -min(gr.clearance, 0.008), gr.point[2]))
+                on_pads = win & (local[:, 1] >= a) & (local[:, 1] <= b)
+                layers = len(np.unique(np.round(local[on_pads, 2] / res)))
+                if len(segs) > 1:
+                    kind = "rim"
+                elif math.hypot(x - com[0], mid - com[1]) > reach:
+                    kind = "handle"
+                else:
+                    kind = "body"
+                key = (round(abs(x - com[0]) / (2 * res)), int((mid - com[1]) * away < 0),
+                       -min(layers, pad_layers - 1), -round(z / (2 * res)), round(t / res))
+                out.append(Grasp(np.array([x, mid, z]), float(level), float(t), float((gap - t) / 2), kind, key))
+                break
+    out.sort(key=lambda gr: gr.key)
     return out
 
 
@@ -752,51 +773,66 @@ class Plan:
     """One expert episode: the candidate_index-th best distinct grasp at the object's yaw, with
     its noise fixed, so that a replay repeats the rehearsal exactly."""
     candidate_index: int
-    jitter: np.ndarray      # 3, waypoint offset (m)
-    hover: float            # height above the grasp point the descent starts from (m)
+    jitter: np.ndarray      # 3, grasp point offset (m)
+    hover: float            # height above the grasp point the descent funnel starts from (m)
+    turn: float = 0.0       # rad: first turn the object this much (about z) with the closed gripper
     grasp: Grasp | None = None
 
 
 class ScriptedExpert:
-    """Privileged waypoint expert: above the grasp point -> descend -> close -> lift.
+    """Privileged expert: a closed-loop approach funnel onto the grasp point, close, lift.
 
-    It sees the object's pose and geometry (the policy never does) and it *rehearses*: it tries
-    its best few distinct grasps in the simulator with the camera off and keeps the first that
-    lifts the object; the episode is then replayed with the camera on (MuJoCo is deterministic,
-    so the replay is the rehearsal). Where the handle lies along the closing axis no top-down
-    grasp exists (a finger cannot enter a closed loop) and plan() returns None. noise=True starts
-    among the best three grasps at random and jitters the waypoints by a few mm, so the
-    demonstrations are diverse (the paper's human demos are)."""
+    It sees the object's pose and collision geometry (the policy never does) and it *rehearses*:
+    it tries the best few distinct pinches (GRASP_RULE) in the simulator with the camera off and
+    keeps the first that lifts the object; the episode is then replayed with the camera on
+    (MuJoCo is deterministic, so the replay is the rehearsal). noise=True jitters the grasp point
+    by +-2 mm and the funnel's height, so demonstrations differ while the choice of pinch stays
+    the rule's (a policy sees one target per state). Raises DVKError when the object offers no
+    pinch at any of 8 yaws."""
 
     def __init__(self, env, rng: np.random.Generator, noise: bool = True, tries: int = 6):
         self.env, self.rng, self.noise, self.tries = env, rng, noise, tries
-        geom = env.geometry
-        if geom.folder not in GRASP_HANDLES:
-            raise DVKError(f"the scripted expert has no handle for {geom.folder!r}; "
-                           f"training objects: {', '.join(TRAINING_OBJECTS)}")
-        self.handle = GRASP_HANDLES[geom.folder]
-        self.solid = voxelize(geom)
+        # 2.5 mm voxels, coarser for large objects (at most ~150k voxels: the search stays seconds)
+        self.res = max(VOXEL_M, float(env.geometry.volumes.sum() / MAX_VOXELS) ** (1 / 3))
+        self.solid = voxelize(env.geometry, self.res)
+        self._cache = {}
+        if not any(self.candidates(y) for y in np.arange(8) * math.pi / 4):
+            raise DVKError(no_pinch_reason(env.geometry))
 
-    def plan(self, yaw: float, xy=(0.0, 0.0), live=None) -> tuple[Plan | None, bool]:
+    def candidates(self, yaw: float, levels=GRIP_LEVELS) -> list[Grasp]:
+        """Distinct ranked pinches at this yaw (cached: a replay ranks exactly as its rehearsal)."""
+        k = (round(yaw % (2 * math.pi), 4), tuple(levels))
+        if k not in self._cache:
+            self._cache[k] = self.distinct(grasp_candidates(self.solid, yaw, self.res, levels))
+        return self._cache[k]
+
+    def plan(self, yaw: float, xy=(0.0, 0.0), live=None, rehearsal: list | None = None) -> tuple[Plan | None, bool]:
         """Try the best distinct grasps at (yaw, xy) until one lifts the object. Returns the plan
         (None if none lifted it) and whether it ran live: with live=callback the first try runs
         with the camera on and calls live(obs, action) at every step (a first try usually
         succeeds, so its frames need no replay); later tries are rehearsals with the camera off,
-        after which the env is left ready to replay the plan with env.reset()."""
+        after which the env is left ready to replay the plan with env.reset(). `rehearsal`, a list,
+        receives the actions of the episode that lifted (a replay must repeat them)."""
         if live is not None and not self.env.use_camera_obs:
             raise DVKError("a live expert episode needs an environment made with render=True")
-        grasps = self.distinct(grasp_candidates(self.solid, self.handle, yaw))
+        grasps = self.candidates(yaw)
         jitter = self.rng.uniform(-0.002, 0.002, 3) * [1, 1, 0.5] if self.noise else np.zeros(3)
         hover = 0.10 + (self.rng.uniform(0.0, 0.03) if self.noise else 0.0)
-        n = min(self.tries, len(grasps))
-        first = int(self.rng.integers(min(3, n))) if self.noise and n else 0
-        for k in range(n):
-            plan, on_camera = Plan((first + k) % n, jitter, hover), live is not None and k == 0
+        # the ranked pinches at this yaw; then, if none lifted, turn the object first (TURNS, the
+        # direction with more pinches at the turned yaw first) and take the best pinch after it
+        plans = [Plan(k, jitter, hover) for k in range(min(self.tries, len(grasps)))]
+        turns = sorted(TURNS, key=lambda a: -len(self.candidates(yaw + a, levels=(-1.0,))))
+        plans += [Plan(0, jitter, hover, turn=a) for a in turns if self.candidates(yaw + a, levels=(-1.0,))]
+        for k, plan in enumerate(plans):
+            on_camera = live is not None and k == 0
+            trace = []
             set_camera(self.env, on_camera)
             self.env.set_next_placement(yaw, xy)
-            lifted = self.run(self.env.reset(), plan, live if on_camera else None)
+            lifted = self.run(self.env.reset(), plan, live if on_camera else lambda obs, action: trace.append(action))
             set_camera(self.env, True)
             if lifted:
+                if rehearsal is not None:
+                    rehearsal[:] = trace
                 return plan, on_camera
         return None, False
 
@@ -811,13 +847,14 @@ class ScriptedExpert:
             obs, _, _, _ = self.env.step(action)
             if self.env._check_success():
                 return True
-            if self.phase == "lift" and self.t_phase > 25 and self.env.object_pose()[0][2] - z0 < 0.02:
-                return False                          # the hand rose ~7 cm without the object
+            if self.lifting and obs["robot0_eef_pos"][2] - self.target[2] > 0.12 and \
+                    self.env.object_pose()[0][2] - z0 < 0.02:
+                return False                          # the hand rose 12 cm without the object
         return False
 
     @staticmethod
     def distinct(grasps: list[Grasp]) -> list[Grasp]:
-        """Drop near-duplicates: one grasp (the best level) per point, points >= 6 mm apart."""
+        """Drop near-duplicates: one grasp per point, points >= 6 mm apart (rank order kept)."""
         kept = []
         for g in grasps:
             if all(np.linalg.norm(g.point - k.point) >= 0.006 for k in kept):
@@ -825,43 +862,91 @@ class ScriptedExpert:
         return kept
 
     def start(self, plan: Plan) -> None:
-        """Begin an episode from a freshly reset env: the grasp is chosen from the object's pose."""
+        """Begin an episode from a freshly reset env: the grasp is chosen from the object's pose
+        (after a turn: from its pose once turned)."""
+        self.plan_now, self.waypoints = plan, []
+        self.closing = self.lifting = False
+        self.prev_eef, self.close_gap = None, None
+        if plan.turn:
+            self.waypoints = self.turn_waypoints(plan.turn)
+        else:
+            self._aim(GRIP_LEVELS)
+
+    def _aim(self, levels) -> None:
         pos, quat = self.env.object_pose()
-        grasps = self.distinct(grasp_candidates(self.solid, self.handle, yaw_of(quat)))
-        grasp = plan.grasp = grasps[plan.candidate_index]
-        self.plan_now, self.grip_cmd = plan, 0.0
-        self.target = pos + grasp.point + plan.jitter
-        self.hover = self.target + [0, 0, plan.hover]
-        self.phase, self.t_phase = "open", 0
+        grasps = self.candidates(yaw_of(quat), levels)
+        if not grasps:                                   # the turn went wrong: nothing to pinch now
+            grasps = [Grasp(np.array([0.0, 0.0, 0.3]), -1.0, 0.0, 0.0, "body")]
+        grasp = self.plan_now.grasp = grasps[min(self.plan_now.candidate_index, len(grasps) - 1)]
+        self.target = pos + grasp.point + self.plan_now.jitter
+
+    def turn_waypoints(self, angle: float) -> list[np.ndarray]:
+        """Where the closed gripper goes to turn the object by `angle` about z: above a start
+        point beside the object's long part (towards its farthest point from the centre of mass:
+        a handle, a tool's shaft), down to 1.2 cm above the table, straight across it, up."""
+        pos, quat = self.env.object_pose()
+        yaw = yaw_of(quat)
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        pts = self.solid @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]).T + pos     # P x 3, world
+        com = pts.mean(0)
+        r = pts[:, :2] - com[:2]
+        tip = pts[int(np.argmax((r ** 2).sum(1)))]
+        radial = (tip[:2] - com[:2]) / np.linalg.norm(tip[:2] - com[:2])
+        tangent = math.copysign(1.0, angle) * np.array([-radial[1], radial[0]])
+        # push halfway out: a straight push at distance d from the pivot keeps touching the part
+        # while it turns (the contact slides out to d / cos(angle), still on it up to ~65 deg)
+        d = 0.45 * float(np.linalg.norm(tip[:2] - com[:2]))
+        contact = com[:2] + d * radial
+        low = pts[:, 2].min() + 0.012                           # eef height: fingertips 4 mm up
+        safe = pts[:, 2].max() + 0.02                           # fingertips clear the object
+        start = contact - 0.035 * tangent
+        end = contact + min(0.15, d * math.tan(min(abs(angle), 1.3))) * tangent
+        return [np.array([*start, safe]), np.array([*start, low]), np.array([*end, low]), np.array([*end, safe])]
 
     def act(self, obs: dict) -> np.ndarray:
+        """The control law, a function of the state (no phase timers): above the grasp point the
+        allowed height shrinks with the horizontal error (a funnel), the gripper command is held
+        (its opening level, then +1 from the moment the pads reach the grasp point), and the lift
+        starts once the fingers have stopped closing."""
         eef = obs["robot0_eef_pos"]
-        self.t_phase += 1
-        grip, goal, speed = 0.0, eef, 0.6
-        if self.phase == "open":             # set the opening level while moving above the grasp point
-            goal = self.hover
-            level = self.plan_now.grasp.level
-            if self.grip_cmd > level + 1e-6:
-                grip, self.grip_cmd = -1.0, self.grip_cmd - 0.2
-            elif self.grip_cmd < level - 1e-6:
-                grip, self.grip_cmd = 1.0, self.grip_cmd + 0.2
-            if np.linalg.norm(self.hover - eef) < 0.01 and abs(self.grip_cmd - level) < 1e-6:
-                self._next("descend")
-        elif self.phase == "descend":
-            goal, speed = self.target, 0.25                         # slow near the object
-            if np.linalg.norm(self.target - eef) < 0.004 or self.t_phase > 40:
-                self._next("close")
-        elif self.phase == "close":
-            goal, grip = self.target, 1.0
-            if self.t_phase >= 14:
-                self._next("lift")
-        elif self.phase == "lift":
-            goal, grip = self.target + [0, 0, 0.17], 1.0
+        moved = np.inf if self.prev_eef is None else float(np.linalg.norm(eef - self.prev_eef))
+        self.prev_eef = eef.copy()
+        if self.waypoints:                   # turning: the closed gripper visits the waypoints
+            goal = self.waypoints[0]
+            if np.linalg.norm(goal - eef) < 0.008 or (len(self.waypoints) > 1 and moved < 0.0005):
+                self.waypoints.pop(0)
+                if not self.waypoints:       # turned: aim at the best pinch of the turned object
+                    self._aim((-1.0,))
+            grip = 1.0 if len(self.waypoints) > 1 else -1.0      # open fully while rising
+            delta = np.clip((goal - eef) / 0.05 * 1.5, -0.6, 0.6)
+            return np.concatenate([delta, [grip]]).astype(np.float32)
+        err = self.target - eef
+        if not self.closing:
+            xy_err = float(np.linalg.norm(err[:2]))
+            height = min(self.plan_now.hover, max(0.0, xy_err - 0.002) * 8.0)   # 1.5 cm off: 10 cm up
+            goal = self.target + [0.0, 0.0, height]
+            dist = float(np.linalg.norm(err))
+            # at the grasp point, or stalled within 1.5 cm of it (a pad resting on the solid)
+            if dist < 0.004 or (dist < 0.015 and moved < 0.0005):
+                self.closing = True
+        if self.closing:
+            gap = float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1])
+            still = float(np.abs(obs["robot0_gripper_qvel"]).max()) < 0.01
+            if self.close_gap is None:
+                self.close_gap = gap
+            self.lifting = self.lifting or (still and self.close_gap - gap > 0.002)
+            goal = self.target + [0.0, 0.0, LIFT_GOAL_M if self.lifting else 0.0]
+        grip = 1.0 if self.closing else (-1.0 if self.plan_now.turn else self.plan_now.grasp.level)
+        speed = float(np.interp(np.linalg.norm(goal - eef), [0.02, 0.08], [0.25, 0.6]))
         delta = np.clip((goal - eef) / 0.05 * 1.5, -speed, speed)  # OSC_POSITION: 1.0 = 5 cm
         return np.concatenate([delta, [grip]]).astype(np.float32)
 
-    def _next(self, phase: str):
-        self.phase, self.t_phase = phase, 0
+
+def no_pinch_reason(geom: ObjectGeometry) -> str:
+    """One line: why the scripted expert cannot grasp this object at all."""
+    return (f"the scripted expert finds no top-down pinch of {geom.folder!r} at any of 8 yaws: no part is "
+            f"both thin enough along the closing axis (at most {100 * (grip_gap(min(GRIP_LEVELS)) - 0.006):.1f} cm) "
+            "and tall enough for the finger pads above the table, with room for the fingers and the hand")
 
 
 def set_camera(env, on: bool) -> None:

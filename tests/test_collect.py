@@ -34,6 +34,10 @@ def test_tiny_collection_writes_well_formed_npz(tiny_demos):
         assert demo["proprio"].shape == (T, C.PROPRIO_DIM) and demo["actions"].shape == (T, 4)
         assert starts[0] == 0 and starts[-1] == T and np.all(np.diff(starts) > 20)
         assert demo["yaw"].shape == (E,) and demo["grasp_point"].shape == (E, 3)
+        assert demo["grasp_kind"].shape == (E,) and set(demo["grasp_kind"]) <= set(C.GRASP_KINDS)
+        pose = demo["object_pose"]                                 # T x 7: xyz + quat wxyz, per frame
+        assert pose.shape == (T, 7) and pose.dtype == np.float32
+        assert np.allclose(np.linalg.norm(pose[:, 3:], axis=1), 1, atol=1e-4)
         assert np.all(np.abs(demo["actions"]) <= 1.0) and np.isfinite(demo["proprio"]).all()
         assert str(demo["object"]) == folder and int(demo["image_size"]) == S
         assert json.loads(str(demo["camera"]))["name"] == C.CAMERA_NAME
@@ -44,8 +48,14 @@ def test_tiny_collection_writes_well_formed_npz(tiny_demos):
             assert eef_z[-1] - eef_z.min() > 0.08
             assert demo["actions"][ep][-1, 3] == 1.0            # gripper closed at the end
             assert demo["images"][ep].std() > 10                  # real frames, not blank
+            # the object's recorded pose: resting at the start, lifted near the end
+            assert pose[ep][-1, 2] - pose[ep][0, 2] > C.LIFT_SUCCESS_M - 0.02
+            yaw0 = C.yaw_of(pose[ep][0, 3:].astype(float))
+            assert abs(np.angle(np.exp(1j * (yaw0 - demo["yaw"][e])))) < 0.02
         assert (out / f"{folder}_contact.png").exists()
-        assert f"{C.display_name(folder)}:" in result.stdout and "attempts" in result.stdout
+        line = next(l for l in result.stdout.splitlines() if l.strip().startswith(f"{C.display_name(folder)}:"))
+        assert "attempts" in line and "ms/frame" in line and "render" in line and "step" in line
+        assert all(f"{k} {int((demo['grasp_kind'] == k).sum())}" in line for k in set(demo["grasp_kind"]))
     assert not list(out.glob("*.tmp*")), "temporary files left behind"
 
 
@@ -80,10 +90,30 @@ def test_unwritable_output_dir(tmp_path):
     assert "not writable" in line
 
 
-def test_untrained_object_has_no_expert(tmp_path):
-    line = one_line_error(run_stage("--objects", "Bell", "--demos", "1", "--out", str(tmp_path)))
-    assert "no handle" in line
-    assert not list(tmp_path.glob("*.npz"))
+def write_plate_folder(root: Path, size=(0.15, 0.15, 0.003)) -> Path:
+    """A GSO-style folder holding one flat plate: too low for the finger pads above the table."""
+    folder = root / "Flat_Plate"
+    folder.mkdir(parents=True)
+    hx, hy, hz = (v / 2 for v in size)
+    verts = [(x, y, z) for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)]
+    faces = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
+    text = "".join(f"v {x} {y} {z}\n" for x, y, z in verts) + "".join("f " + " ".join(map(str, f)) + "\n" for f in faces)
+    for name in ("model.obj", "model_collision_0.obj"):
+        (folder / name).write_text(text)
+    return folder
+
+
+def test_object_without_a_pinch_ends_in_one_line(tmp_path):
+    write_plate_folder(tmp_path / "assets")
+    env = {"DVK_ASSETS": str(tmp_path / "assets")}
+    line = one_line_error(run_stage("--objects", "Flat_Plate", "--demos", "1", "--out", str(tmp_path / "demos"), env=env))
+    assert "no top-down pinch of 'Flat_Plate'" in line and "7.3 cm" in line and "table" in line
+    assert not (tmp_path / "demos").exists() or not list((tmp_path / "demos").glob("*.npz"))
+    # the ceiling gives it 0 % and the same reason instead of failing
+    res = run_stage("--ceiling", "--objects", "Flat_Plate", "--ceiling-yaws", "2", "--results", str(tmp_path / "r"), env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    entry = json.loads((tmp_path / "r" / "expert_ceiling.json").read_text())["Flat_Plate"]
+    assert entry["rate"] == 0.0 and "no top-down pinch" in entry["reason"]
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):

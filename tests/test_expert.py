@@ -1,62 +1,94 @@
-"""The scripted expert (stage 01) lifts every training object where a top-down handle grasp is
-possible, and over a sweep of yaws reaches a stated floor. Real physics, real geometry."""
+"""The scripted expert (stage 01) plans from the collision geometry alone: it lifts every training
+mug where its handle lies along the closing axis (a rim pinch), a folder no table ever named, the
+screwdriver lying along the closing axis (turned first), and says in one line why it cannot grasp
+an object that offers no pinch. Real physics, real geometry."""
+import math
+
 import numpy as np
 import pytest
 
 import common as C
 
-# Yaws (deg) where the handle lies across the closing axis (world y): the handle points along
-# +-x, so the pads squeeze the loop's sides. The expert must lift the object at each of them.
-ACROSS_YAWS = [0.0, 180.0]
-SWEEP_YAWS = np.arange(12) * 30.0          # every 30 deg of the 360 deg sweep
-# Floor of the 12-yaw sweep: a fixed-yaw gripper cannot take a closed handle loop that lies along
-# the closing axis (DESIGN.md); measured ceilings over 50 yaws are in the README.
-SWEEP_FLOOR = 0.4
+# The GSO mugs' handles point along the object's x axis: at these yaws they lie along world y,
+# the axis the fingers close along, where no top-down pinch of the handle exists.
+ALONG_YAWS = [90.0, 270.0]
 
 
-@pytest.fixture(scope="module", params=C.TRAINING_OBJECTS)
-def expert(request):
-    env = C.make_env(request.param, render=False)
-    yield C.ScriptedExpert(env, np.random.default_rng(0), noise=False, tries=6)
+def make_expert(name, tries=6):
+    env = C.make_env(name, render=False)
+    return env, C.ScriptedExpert(env, np.random.default_rng(0), noise=False, tries=tries)
+
+
+@pytest.mark.parametrize("name", C.MUGS)
+def test_mug_lifts_where_its_handle_lies_along_the_closing_axis(name):
+    env, expert = make_expert(name)
+    ext = env.geometry.extents
+    assert ext[0] > ext[1] + 0.02, "the handle should stick out along the object's x axis"
+    for yaw in ALONG_YAWS:
+        plan, _ = expert.plan(math.radians(yaw))
+        assert plan is not None, f"{name} not lifted at yaw {yaw} deg"
+        assert plan.grasp.kind == "rim" and plan.turn == 0.0
     env.close()
 
 
-def test_expert_lifts_across_axis_and_meets_sweep_floor(expert):
-    for yaw in ACROSS_YAWS:
-        assert expert.plan(np.radians(yaw))[0] is not None, f"expert failed at yaw {yaw} deg"
-    rate = np.mean([expert.plan(np.radians(y))[0] is not None for y in SWEEP_YAWS])
-    assert rate >= SWEEP_FLOOR, f"expert lifted it at {rate:.0%} of 12 yaws, floor {SWEEP_FLOOR:.0%}"
+def test_unnamed_folder_gets_a_plan_and_lifts():
+    """The school bell was never in any grasp table: the search over its whole body finds pinches."""
+    env, expert = make_expert("Bell", tries=3)
+    assert expert.candidates(0.0), "no pinch found on the bell"
+    assert expert.plan(0.0)[0] is not None
+    env.close()
+
+
+def test_screwdriver_along_the_closing_axis_is_turned_then_lifted():
+    """Lying along y the screwdriver offers no pinch (every cross-section along y is its length):
+    the expert turns it with the closed gripper first, then pinches it, within the horizon."""
+    env, expert = make_expert("Screwdriver")
+    assert expert.candidates(math.radians(90.0)) == []
+    steps = []
+    plan, _ = expert.plan(math.radians(90.0), rehearsal=steps)
+    assert plan is not None and plan.turn != 0.0
+    assert len(steps) < C.HORIZON
+    env.close()
 
 
 @pytest.mark.parametrize("name", ["Mug D", "Pan"])
-def test_live_and_replayed_episodes_lift_with_camera(name):
-    """A live first try records one upright frame per step; a plan replayed from a reset lifts
-    the object again (MuJoCo is deterministic, so a rehearsal can be replayed on camera)."""
+def test_replay_repeats_the_rehearsal_on_camera(name):
+    """A rehearsal with the camera off and its replay with the camera on take the same actions
+    (MuJoCo is deterministic) and both lift the object; frames are upright and real."""
     env = C.make_env(name, image_size=64, render=True)
     expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=True, tries=6)
-    frames = []
-    plan, live = expert.plan(0.0, live=lambda obs, action: frames.append(C.image_from_obs(obs)))
-    assert plan is not None
-    if live:
-        assert len(frames) > 20 and frames[0].shape == (64, 64, 3) and frames[0].std() > 10
+    rehearsal, frames, actions = [], [], []
+    plan, live = expert.plan(0.3, rehearsal=rehearsal)
+    assert plan is not None and not live and len(rehearsal) > 20
+
+    def record(obs, action):
+        frames.append(C.image_from_obs(obs))
+        actions.append(action)
+
     obs = env.reset()
     z0 = env.object_pose()[0][2]
-    assert expert.run(obs, plan)
+    assert expert.run(obs, plan, live=record)
+    assert np.array_equal(np.stack(actions), np.stack(rehearsal))
     assert env.object_pose()[0][2] - z0 >= C.LIFT_SUCCESS_M - 0.003
+    assert frames[0].shape == (64, 64, 3) and frames[0].std() > 10
+    # the gripper command is held, never pulsed: one switch, from the opening level to +1
+    grip = np.stack(actions)[:, 3]
+    assert set(np.unique(grip)) <= {-1.0, 0.0, 1.0} and np.count_nonzero(np.diff(grip)) == 1
     env.close()
 
 
-def test_voxels_and_grasp_candidates_follow_the_geometry():
+def test_voxels_and_the_rule_follow_the_geometry():
     geom = C.load_geometry("Mug A")
     solid = C.voxelize(geom)
     voxel_volume = len(solid) * C.VOXEL_M ** 3
     assert abs(voxel_volume / geom.volumes.sum() - 1) < 0.15      # voxels fill the hulls
-    handle_side, handle_start = C.GRASP_HANDLES[geom.folder]
-    grasps = C.grasp_candidates(solid, (handle_side, handle_start), 0.0)
-    assert grasps, "a handle pointing along +x must be graspable"
-    best = grasps[0]
-    assert handle_side * best.point[0] > handle_start - 0.005       # on the handle, not the body
-    assert 0.005 <= best.thickness < C.grip_gap(best.level)
-    # rotating the object by 180 deg mirrors the grasp through the object's centre
-    mirrored = C.grasp_candidates(solid, (handle_side, handle_start), np.pi)[0]
+    com = solid.mean(0)
+    # handle along +y (yaw 90): the rim pinch on the other side, in line with the centre of mass
+    best = C.grasp_candidates(solid, math.radians(90))[0]
+    assert best.kind == "rim" and best.point[1] < -0.03
+    assert abs(best.point[0] - (-com[1])) <= 0.0075                # world x of the centre of mass at yaw 90
+    assert 0.005 <= best.thickness < C.grip_gap(best.level) - 0.006 + 1e-9
+    assert best.point[2] > geom.extents[2] / 2 - 0.03                # near the rim, not down the cup
+    # rotating the object by 180 deg mirrors the pinch through the object's centre
+    mirrored = C.grasp_candidates(solid, math.radians(270))[0]
     assert np.allclose(mirrored.point[:2], -best.point[:2], atol=0.006)
