@@ -23,6 +23,7 @@ Writes demos/<folder>.npz:
     episode_starts int64  E + 1           frame offsets: episode e is [starts[e], starts[e+1])
     yaw, xy, grasp_point, grasp_level     per episode: placement and the expert's grasp
     grasp_kind    str     E               rim / handle / body (common.GRASP_KINDS)
+    turn_deg      float   E               the turn the closed gripper gave the object first (0: none)
     seed, image_size, camera, object, control_hz
 and demos/<folder>_contact.png, a contact sheet of demo frames. --ceiling writes
 results/expert_ceiling.json instead: the benchmark's ceiling, printed beside every result.
@@ -63,7 +64,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     env = C.make_env(name, image_size=image_size, render=True, seed=seed)
     expert = C.ScriptedExpert(env, rng, noise=True, tries=3)
     images, proprio, actions, poses, starts = [], [], [], [], [0]
-    episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": [], "grasp_kind": []}
+    episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": [], "grasp_kind": [], "turn_deg": []}
     attempts, t0 = 0, time.time()
     while len(starts) - 1 < n_demos and attempts < max_attempts:
         attempts += 1
@@ -89,7 +90,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         actions += ep_act
         poses += ep_pose
         starts.append(len(images))
-        for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level, plan.grasp.kind)):
+        for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level, plan.grasp.kind, np.degrees(plan.turn))):
             episodes[k].append(v)
         bar.update(1)
         bar.set_postfix(attempts=attempts, frames=len(images))
@@ -97,6 +98,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     render_s, step_s = time_one_render(env, image_size), time_one_step(env)
     env.close()
     kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
+    kinds["turned first"] = int(np.count_nonzero(episodes["turn_deg"]))
     stats = dict(attempts=attempts, successes=len(starts) - 1, frames=len(images), seconds=seconds,
                  render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds)
     if stats["successes"] == 0:
@@ -106,7 +108,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         object_pose=np.stack(poses), episode_starts=np.asarray(starts, dtype=np.int64),
         yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
-        grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_),
+        grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_), turn_deg=np.asarray(episodes["turn_deg"]),
         seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
         control_hz=np.int64(C.CONTROL_HZ), camera=np.str_(json.dumps(C.camera_spec())))
     return arrays, stats
@@ -163,7 +165,7 @@ def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int, for
             print(f"{C.display_name(folder):>12}: in {path} already, skipping (pass --force to remeasure)")
             continue
         env = C.make_env(name, render=False, seed=seed)
-        t0, kinds, reason = time.time(), [], None
+        t0, kinds, turns, reason = time.time(), [], [], None
         try:
             expert = C.ScriptedExpert(env, np.random.default_rng(seed), noise=False, tries=6)
         except C.DVKError as e:
@@ -171,10 +173,11 @@ def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int, for
         for y in C.progress(yaws, desc=C.display_name(folder)):
             plan = expert.plan(np.radians(y))[0] if expert is not None else None
             kinds.append(plan.grasp.kind if plan is not None else None)
+            turns.append(round(float(np.degrees(plan.turn)), 1) if plan is not None else None)
         env.close()
         success = [k is not None for k in kinds]
         entry = dict(name=C.display_name(folder), yaws_deg=yaws.tolist(), success=success,
-                     rate=float(np.mean(success)), grasp_kind=kinds,
+                     rate=float(np.mean(success)), grasp_kind=kinds, turn_deg=turns,
                      failed_yaws_deg=[float(y) for y, s in zip(yaws, success) if not s],
                      grasp_rule=C.GRASP_RULE, seconds=round(time.time() - t0, 1))
         if reason is not None:
@@ -183,7 +186,8 @@ def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int, for
         table[folder] = entry
         mix = {k: kinds.count(k) for k in C.GRASP_KINDS if k in kinds}
         print(f"{C.display_name(folder):>12}: expert lifts it at {np.mean(success):.0%} of {n_yaws} yaws "
-              f"({time.time() - t0:.0f} s; pinches {mix}); fails at {entry['failed_yaws_deg']}"
+              f"({time.time() - t0:.0f} s; pinches {mix}, turned first at {[y for y, t in zip(yaws, turns) if t]}); "
+              f"fails at {entry['failed_yaws_deg']}"
               + (f"; {reason}" if reason else ""), flush=True)
         C.save_json_atomic(path, table)          # after each object: an interrupted sweep keeps the rest
     print(f"wrote {path}")

@@ -839,7 +839,7 @@ class ScriptedExpert:
     def run(self, obs: dict, plan: Plan, live=None) -> bool:
         """One episode from a freshly reset env; stops early once the lift has visibly failed."""
         self.start(plan)
-        z0 = self.env.object_pose()[0][2]
+        z0, top = self.env.object_pose()[0][2], 0
         for _ in range(HORIZON):
             action = self.act(obs)
             if live is not None:
@@ -847,9 +847,12 @@ class ScriptedExpert:
             obs, _, _, _ = self.env.step(action)
             if self.env._check_success():
                 return True
-            if self.lifting and obs["robot0_eef_pos"][2] - self.target[2] > 0.12 and \
-                    self.env.object_pose()[0][2] - z0 < 0.02:
+            rose = obs["robot0_eef_pos"][2] - self.target[2] if self.lifting else 0.0
+            if rose > 0.12 and self.env.object_pose()[0][2] - z0 < 0.02:
                 return False                          # the hand rose 12 cm without the object
+            top = top + 1 if rose > LIFT_GOAL_M - 0.01 else 0
+            if top > 10:
+                return False                          # at the top for 0.5 s and not lifted enough
         return False
 
     @staticmethod

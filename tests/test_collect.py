@@ -56,6 +56,7 @@ def test_tiny_collection_writes_well_formed_npz(tiny_demos):
         line = next(l for l in result.stdout.splitlines() if l.strip().startswith(f"{C.display_name(folder)}:"))
         assert "attempts" in line and "ms/frame" in line and "render" in line and "step" in line
         assert all(f"{k} {int((demo['grasp_kind'] == k).sum())}" in line for k in set(demo["grasp_kind"]))
+        assert f"turned first {np.count_nonzero(demo['turn_deg'])}" in line
     assert not list(out.glob("*.tmp*")), "temporary files left behind"
 
 

@@ -84,7 +84,7 @@ def test_rerun_skips_finished_objects(chain):
 def test_expert_through_the_harness_reproduces_its_ceiling(tmp_path):
     """The harness (placement, reset, lockstep stepping, success check) run with the scripted expert
     as the policy gives, yaw by yaw, the expert's own ceiling on Mug D (4 yaws: 0, 90, 180, 270;
-    measured [True, False, True, False]: the 90/270 deg wedges are infeasible)."""
+    the rim pinch lifts it at all four)."""
     run("01_collect_demos.py", "--ceiling", "--objects", "Mug D", "--ceiling-yaws", 4, "--results", tmp_path)
     run("05_evaluate.py", "--expert", "--objects", "Mug D", "--rollouts", 4, "--horizon", 200, "--results", tmp_path)
     ceiling = json.loads((tmp_path / "expert_ceiling.json").read_text())["Room_Essentials_Mug_White_Yellow"]
@@ -92,7 +92,7 @@ def test_expert_through_the_harness_reproduces_its_ceiling(tmp_path):
     rollouts = got["seeds"]["0"]
     assert [r["yaw_deg"] for r in rollouts] == ceiling["yaws_deg"]
     assert [r["success"] for r in rollouts] == ceiling["success"]
-    assert 0 < sum(ceiling["success"]) < 4                          # both outcomes occur
+    assert sum(ceiling["success"]) >= 3
     assert f"| Train | Mug D | {100 * ceiling['rate']:.1f} ± 0.0 | {100 * ceiling['rate']:.1f} (4 yaws) |" in \
         (tmp_path / "expert.md").read_text()
 
