@@ -647,7 +647,8 @@ HAND_ENDS = (0.106, 0.027)       # ... and its ends (0.080 < |y| <= 0.106) reach
 # expert only holds a command: 0 until it closes (half open) or -1 (fully open, 7.9 cm), then +1.
 GRIP_LEVELS = (0.0, -1.0)
 LIFT_GOAL_M = 0.25               # lift the hand this far: a pinched rim lets the object hang tilted
-TURNS = tuple(math.radians(a) for a in (60, -60, 85, -85))   # tried when no pinch lifts the object as it lies
+TURNS = tuple(math.radians(a) for a in (60, -60))   # tried when no pinch lifts the object as it lies
+TURN_TRIES = 3                   # pinches tried after each turn
 GRASP_KINDS = ("rim", "handle", "body")   # a finger inside a cavity / a part away from the mass / the rest
 
 
@@ -822,7 +823,8 @@ class ScriptedExpert:
         # direction with more pinches at the turned yaw first) and take the best pinch after it
         plans = [Plan(k, jitter, hover) for k in range(min(self.tries, len(grasps)))]
         turns = sorted(TURNS, key=lambda a: -len(self.candidates(yaw + a, levels=(-1.0,))))
-        plans += [Plan(0, jitter, hover, turn=a) for a in turns if self.candidates(yaw + a, levels=(-1.0,))]
+        plans += [Plan(k, jitter, hover, turn=a) for a in turns if self.candidates(yaw + a, levels=(-1.0,))
+                  for k in range(TURN_TRIES)]
         for k, plan in enumerate(plans):
             on_camera = live is not None and k == 0
             trace = []
