@@ -820,12 +820,15 @@ class ScriptedExpert:
         jitter = self.rng.uniform(-0.002, 0.002, 3) * [1, 1, 0.5] if self.noise else np.zeros(3)
         hover = 0.10 + (self.rng.uniform(0.0, 0.03) if self.noise else 0.0)
         # the ranked pinches at this yaw; then, if none lifted, turn the object first (TURNS, the
-        # direction with more pinches at the turned yaw first) and take the best pinch after it
-        plans = [Plan(k, jitter, hover) for k in range(min(self.tries, len(grasps)))]
-        turns = sorted(TURNS, key=lambda a: -len(self.candidates(yaw + a, levels=(-1.0,))))
-        plans += [Plan(k, jitter, hover, turn=a) for a in turns if self.candidates(yaw + a, levels=(-1.0,))
-                  for k in range(TURN_TRIES)]
-        for k, plan in enumerate(plans):
+        # direction with more pinches at the turned yaw first) and take the best pinches after it
+        def plans():                                # lazily: the turned yaws are searched only if needed
+            yield from (Plan(k, jitter, hover) for k in range(min(self.tries, len(grasps))))
+            levels = (-1.0,)                        # the gripper opens fully after a turn
+            for a in sorted(TURNS, key=lambda a: -len(self.candidates(yaw + a, levels))):
+                if self.candidates(yaw + a, levels):
+                    yield from (Plan(k, jitter, hover, turn=a) for k in range(TURN_TRIES))
+
+        for k, plan in enumerate(plans()):
             on_camera = live is not None and k == 0
             trace = []
             set_camera(self.env, on_camera)
