@@ -65,7 +65,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     expert = C.ScriptedExpert(env, rng, noise=True, tries=3)
     images, proprio, actions, poses, starts = [], [], [], [], [0]
     episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": [], "grasp_kind": [], "turn_deg": []}
-    attempts, t0 = 0, time.time()
+    attempts, t0, replay_s = 0, time.time(), 0.0
     while len(starts) - 1 < n_demos and attempts < max_attempts:
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
@@ -82,7 +82,10 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
             ep_act.append(action)
             ep_pose.append(np.concatenate(env.object_pose()).astype(np.float32))   # xyz + quat wxyz
 
-        if not expert.run(env.reset(), plan, live=record) or not np.array_equal(np.stack(ep_act), np.stack(rehearsal)):
+        t_replay = time.time()
+        lifted = expert.run(env.reset(), plan, live=record)
+        replay_s += time.time() - t_replay
+        if not lifted or not np.array_equal(np.stack(ep_act), np.stack(rehearsal)):
             raise C.DVKError(f"the camera replay of a rehearsed {name!r} episode (yaw {np.degrees(yaw):.1f} deg) "
                              "differs from its rehearsal; the simulation is not deterministic here")
         images += ep_img
@@ -100,7 +103,8 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
     kinds["turned first"] = int(np.count_nonzero(episodes["turn_deg"]))
     stats = dict(attempts=attempts, successes=len(starts) - 1, frames=len(images), seconds=seconds,
-                 render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds)
+                 render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds,
+                 replay_ms=1000 * replay_s / max(len(images), 1))
     if stats["successes"] == 0:
         raise C.DVKError(f"the expert lifted {name!r} in none of {attempts} attempts; nothing was written")
     arrays = dict(
@@ -224,7 +228,8 @@ def main():
     for name, s in summary:
         print(f"{name:>12}: {s['attempts']} attempts, {s['successes']} successes, {s['frames']} frames, "
               f"{s['seconds']:.0f} s ({1000 * s['seconds'] / max(s['frames'], 1):.0f} ms/frame; "
-              f"one {image_size}px render {s['render_ms']:.0f} ms + one step {s['step_ms']:.0f} ms); pinches "
+              f"{s['replay_ms']:.0f} ms/frame of it in the camera replay = render + step; alone one {image_size}px "
+              f"render {s['render_ms']:.0f} ms + one step {s['step_ms']:.0f} ms); pinches "
               + ", ".join(f"{k} {n}" for k, n in s["kinds"].items()))
 
 
