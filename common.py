@@ -785,7 +785,8 @@ class ScriptedExpert:
 
     It sees the object's pose and collision geometry (the policy never does) and it *rehearses*:
     it tries the best few distinct pinches (GRASP_RULE) in the simulator with the camera off and
-    keeps the first that lifts the object; the episode is then replayed with the camera on
+    keeps the first that lifts the object (where none does, it turns the object with the closed
+    gripper first, TURNS, and tries the turned object's best pinches); the episode is then replayed with the camera on
     (MuJoCo is deterministic, so the replay is the rehearsal). noise=True jitters the grasp point
     by +-2 mm and the funnel's height, so demonstrations differ while the choice of pinch stays
     the rule's (a policy sees one target per state). Raises DVKError when the object offers no
