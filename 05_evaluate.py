@@ -198,7 +198,7 @@ def ceiling_cell(folder: str, ceiling: dict) -> str:
         return f"{100 * c['rate']:.1f} ({len(c['yaws_deg'])} yaws)"
     if folder not in C.available_folders():
         return "n/a (no asset)"
-    return "not measured" if folder in C.GRASP_HANDLES else "n/a (no expert grasp)"
+    return "not measured"
 
 
 def fmt(rate: Rate) -> str:

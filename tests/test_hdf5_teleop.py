@@ -179,8 +179,7 @@ def _pan_grasp(episode: int):
         env.set_next_placement(yaw, xy)
         env.reset()
         pos, quat = env.object_pose()
-        grasps = [g for g in C.grasp_candidates(solid, C.GRASP_HANDLES[env.geometry.folder], C.yaw_of(quat))
-                  if g.level == -1.0]
+        grasps = [g for g in C.grasp_candidates(solid, C.yaw_of(quat)) if g.level == -1.0 and g.kind == "handle"]
         if grasps:
             env.close()
             return seed, yaw, pos + max(grasps, key=lambda g: g.clearance).point
