@@ -2925,22 +2925,19 @@ class LivePolicy:
             images = np.stack([image_from_obs(o) for o in obs_list])
             obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
         s = torch.as_tensor(np.stack([proprio_from_obs(o) for o in obs_list]))  # B x 9
-        if self.seq_len:                                                          # LSTM state per slot
-            for i in slots:
-                if self.count[i] % self.seq_len == 0:
+        acts = []
+        for j, i in enumerate(slots):   # row by row: GEMM kernels change their sums with the row
+            if self.seq_len:            # count, and an env's rollout must not depend on its batch
+                if self.count[i] % self.seq_len == 0:                             # LSTM state per slot
                     self.state[i] = None
                 self.count[i] += 1
-            hidden = self.model.head.lstm.hidden_size
-            zeros = torch.zeros(self.model.head.lstm.num_layers, 1, hidden)
-            hs = [self.state[i] or (zeros, zeros) for i in slots]
-            state = (torch.cat([h for h, _ in hs], 1), torch.cat([c for _, c in hs], 1))
-            a, (h, c) = self.model.act(obs, s, state)
-            for j, i in enumerate(slots):
-                self.state[i] = (h[:, j:j + 1], c[:, j:j + 1])
-        else:
-            a, _ = self.model.act(obs, s)                                         # B x 4 or B x K x 4
-            if a.dim() == 3:
-                a = self.ensemble(a, slots)
+                a, self.state[i] = self.model.act(obs[j:j + 1], s[j:j + 1], self.state[i])
+            else:
+                a, _ = self.model.act(obs[j:j + 1], s[j:j + 1])                   # 1 x 4 or 1 x K x 4
+            acts.append(a)
+        a = torch.cat(acts)                                                       # B x 4 or B x K x 4
+        if a.dim() == 3:
+            a = self.ensemble(a, slots)
         a = a.clamp(-1, 1)
         # robosuite's Panda gripper moves by 0.2 * sign(grip) every step, so any small non-zero
         # regression output would drift it shut (or open) on the way to the object; the expert's
