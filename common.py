@@ -1389,9 +1389,11 @@ class ScriptedExpert:
             on_camera = live is not None and k == 0
             trace = []
             set_camera(self.env, on_camera)
-            self.env.set_next_placement(yaw, xy)
-            lifted = self.run(self.env.reset(), plan, live if on_camera else lambda obs, action: trace.append(action))
-            set_camera(self.env, True)
+            try:
+                self.env.set_next_placement(yaw, xy)
+                lifted = self.run(self.env.reset(), plan, live if on_camera else lambda obs, action: trace.append(action))
+            finally:                                # an error must not leave the camera off
+                set_camera(self.env, True)
             if lifted:
                 if rehearsal is not None:
                     rehearsal[:] = trace
@@ -3080,7 +3082,8 @@ class KeypointCensus:
 # started with one thread per library, that imports the main script and this module once; each
 # worker forks from it, then builds its env. ~1 GB resident per worker.
 
-WORKER_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", f"{CAMERA_NAME}_image")  # what policies read
+WORKER_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_gripper_qvel",
+                   f"{CAMERA_NAME}_image")  # what policies and the scripted expert read
 # one thread per worker (the parallelism is the other workers); LP_NUM_THREADS=0: Mesa's llvmpipe
 # (EGL without a GPU) rasterises in the calling thread, not one thread per core.
 # workers run niced: when the envs outnumber the free cores, the ViT's thread in the main process

@@ -179,7 +179,9 @@ def _pan_grasp(episode: int):
         env.set_next_placement(yaw, xy)
         env.reset()
         pos, quat = env.object_pose()
-        grasps = [g for g in C.grasp_candidates(solid, C.yaw_of(quat)) if g.level == -1.0 and g.kind == "handle"]
+        c, s = np.cos(C.yaw_of(quat)), np.sin(C.yaw_of(quat))
+        on_handle = lambda p: c * p[0] + s * p[1] > 0.07      # the pan's handle: object x > 7 cm
+        grasps = [g for g in C.grasp_candidates(solid, C.yaw_of(quat)) if g.level == -1.0 and on_handle(g.point)]
         if grasps:
             env.close()
             return seed, yaw, pos + max(grasps, key=lambda g: g.clearance).point
