@@ -68,16 +68,18 @@ def test_expert_through_workers_matches_in_process(envs):
 
 
 def test_dvk_policy_through_workers_matches_in_process(envs):
-    """Same frames -> same keypoints -> same actions. The bf16 ViT's numbers depend slightly on the
-    batch size, so pipelined E envs (batches of E/2) are compared with in-process E/2."""
+    """Same frames -> same keypoints -> same actions, whatever the batching: the bf16 ViT and the
+    head give a frame the same numbers alone or in a batch, so 4 envs in process, 1 env at a time,
+    4 workers and 4 workers pipelined (ViT batches of 2) roll out identically (05's --envs,
+    --workers and --pipeline cannot change a result)."""
     local, remote = envs
     policy, horizon = dvk_policy(), 12
     ref = C.run_lockstep(local, policy, YAWS, horizon, record=len(YAWS))
     assert all(r.steps == horizon and len(r.keypoints) == horizon for r in ref)
     assert differences(ref, C.run_lockstep(remote, policy, YAWS, horizon, record=len(YAWS))) == []
-    ref_half = C.run_lockstep(local[:2], policy, YAWS, horizon, record=len(YAWS))
+    assert differences(ref, C.run_lockstep(local[:1], policy, YAWS, horizon, record=len(YAWS))) == []
     got = C.run_lockstep(remote, policy, YAWS, horizon, record=len(YAWS), pipeline=True)
-    assert differences(ref_half, got) == []
+    assert differences(ref, got) == []
 
 
 def test_worker_errors_stay_with_their_env():
