@@ -465,8 +465,8 @@ def evaluate_method(args, cfg, method, out, ceiling) -> Path:
                 write_strip(strips / f"{group}_{folder}_rollout", recorded)
             t = entry["timing"]
             print(f"{entry['name']:>18}: success % {fmt(rate_of(entry))}, {t['env_steps']} env steps in "
-                  f"{t['loop_s']:.1f} s = {t['steps_per_s']:.2f} steps/s with {t['envs']} envs in lockstep "
-                  f"(ViT-only bound {t['vit_only_steps_per_s']} steps/s)")
+                  f"{t['loop_s']:.1f} s = {t['steps_per_s']:.2f} steps/s with {t['envs']} envs in lockstep"
+                  + (f" (ViT-only bound {t['vit_only_steps_per_s']} steps/s)" if t["vit_only_steps_per_s"] else ""))
         # re-read before writing: another 05 (e.g. a second fold's lane) may have added its objects meanwhile
         on_disk = C.load_json(json_path, rerun) if json_path.exists() else {}
         if all(on_disk.get(k) == results[k] for k in ("rollouts", "horizon", "seeds")):
