@@ -98,8 +98,11 @@ def parse_args():
                    "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
     p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
                    "temporally ensembled in the loop); 1 = one action (the paper's)")
+    p.add_argument("--history", type=int, default=1, help="MLP: proprio of the last K steps (s_t and s_t - s_(t-j), "
+                   "j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
+    p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
@@ -167,10 +170,15 @@ def build_dataset(names, args, refs, resize):
     for name in names:
         folder = C.folder_name(name)
         demo = C.load_demos(args.demos, name, args.preset)                        # npz or robomimic HDF5
-        obs.append(visual_state(name, folder, demo, args, refs, resize, [C.folder_name(n) for n in names]))
-        proprio.append(torch.as_tensor(demo["proprio"], dtype=torch.float32))   # T x 9
-        actions.append(torch.as_tensor(demo["actions"], dtype=torch.float32))   # T x 4
-        starts += [starts[-1] + int(t) for t in demo["episode_starts"][1:]]
+        bounds = np.asarray(demo["episode_starts"])                               # E + 1 frame offsets
+        n_demos = len(bounds) - 1 if args.demos_per_object is None else args.demos_per_object
+        if not 0 < n_demos < len(bounds):
+            raise C.DVKError(f"--demos-per-object {n_demos}: {args.demos / folder} holds {len(bounds) - 1} demos")
+        T = int(bounds[n_demos])                                                  # the first n_demos episodes
+        obs.append(visual_state(name, folder, demo, args, refs, resize, [C.folder_name(n) for n in names])[:T])
+        proprio.append(torch.as_tensor(demo["proprio"][:T], dtype=torch.float32))   # T x 9
+        actions.append(torch.as_tensor(demo["actions"][:T], dtype=torch.float32))   # T x 4
+        starts += [starts[-1] + int(t) for t in bounds[1:n_demos + 1]]
         cam.add(int(demo["image_size"]))
     if len(cam) != 1:
         raise C.DVKError(f"the demos were recorded at different camera sizes {sorted(cam)}; recollect them")
@@ -237,13 +245,18 @@ def main():
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
-                grip=args.grip, chunk=args.chunk,
+                grip=args.grip, chunk=args.chunk, history=args.history,
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
     X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
     run_dir = C.ensure_writable_dir(args.runs / name)          # after the inputs are checked: no empty run folder
     Y = C.chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
+    if args.history < 1 or args.chunk < 1:
+        raise C.DVKError(f"--history and --chunk count steps: at least 1 (got {args.history}, {args.chunk})")
+    if args.history > 1 and args.head != "mlp":
+        raise C.DVKError("--history is for the MLP head (the RNN keeps its own memory)")
+    S = C.with_history(S, starts, args.history)                                    # T x 9 * history
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)

@@ -1181,13 +1181,18 @@ def image_from_obs(obs: dict) -> np.ndarray:
 # One rule ranks the pinches (GRASP_RULE): the centre of mass must hang in the closing plane,
 # because the pads resist a turn about the closing axis (friction of two small patches) far
 # worse than a turn about any other axis (the pads' whole width pushes back). So: the pinch
-# nearest the centre of mass along x (5 mm steps); then on the side of the centre of mass away
-# from the bounding-box centre (away from a handle); then as high as the pads still lie fully
-# on the solid; then the thinnest. On a mug this is the rim wall on the side away from the
-# handle at every yaw; on the pan the rim of the pan; on a tool its cross-section at the centre
-# of mass, else the thinnest part nearest to it.
-GRASP_RULE = ("nearest the centre of mass along x, on the side away from the bounding-box centre, "
-              "highest with the pads fully on the solid, thinnest")
+# on the side of the centre of mass (along y) away from the object's farthest point from it (a
+# handle, a tool's end; pinches within SIDE_NEUTRAL_M of the centre of mass have no side); then
+# nearest the centre of mass along x (5 mm steps); then as high as the pads still lie fully on
+# the solid; then the thinnest. On a mug this is the rim wall on the side away from the handle;
+# on the pan the rim of the pan; on a tool its cross-section at the centre of mass, else the
+# thinnest part nearest to it. The side comes first and follows a part that turns with the
+# object, so the chosen pinch moves continuously with the yaw and jumps to the other side only
+# where that part points along x: twice per turn (what a policy must learn is then one target
+# per state, not a coin flip between two sides that it would average).
+GRASP_RULE = ("on the side away from the part farthest from the centre of mass, nearest the centre of mass "
+              "along x, highest with the pads fully on the solid, thinnest")
+SIDE_NEUTRAL_M = 0.01           # pinches within 1 cm of the centre of mass along y have no side
 VOXEL_M = 0.0025                 # voxel side for the grasp search (2.5 mm)
 MAX_VOXELS = 150_000             # larger objects get coarser voxels
 # Panda gripper collision geometry relative to the eef site, measured from the MJCF meshes
@@ -1276,7 +1281,11 @@ def grasp_candidates(solid_obj: np.ndarray, yaw: float, res: float = VOXEL_M, le
     pts = solid_obj @ R.T                                   # P x 3, world axes, object-centred
     pts = pts[np.argsort(pts[:, 0])]
     com = pts.mean(0)                                       # the mass is spread by volume
-    away = -1.0 if (pts[:, 1].max() + pts[:, 1].min()) / 2 > com[1] else 1.0
+    # the side away from the part farthest from the centre of mass (a handle, a tool's end): its
+    # direction turns with the object, so the preferred side flips only twice per turn, where that
+    # part points along x (a bounding-box test flipped at 6 yaws on Mug D: demos a BC policy averages)
+    tip = pts[int(np.argmax(((pts[:, :2] - com[:2]) ** 2).sum(1)))]
+    away = -1.0 if tip[1] > com[1] else 1.0
     reach = 0.4 * float(np.linalg.norm(np.ptp(pts[:, :2], 0))) / 2
     bottom = pts[:, 2].min() - res / 2
     max_t = grip_gap(min(levels)) - 0.006
@@ -1312,7 +1321,8 @@ def grasp_candidates(solid_obj: np.ndarray, yaw: float, res: float = VOXEL_M, le
                     kind = "handle"
                 else:
                     kind = "body"
-                key = (round(abs(x - com[0]) / (2 * res)), int((mid - com[1]) * away < 0),
+                wrong_side = int((mid - com[1]) * away < -SIDE_NEUTRAL_M)      # a cross-section at the mass is neutral
+                key = (wrong_side, round(abs(x - com[0]) / (2 * res)),
                        -min(layers, pad_layers - 1), -round(z / (2 * res)), round(t / res))
                 out.append(Grasp(np.array([x, mid, z]), float(level), float(t), float((gap - t) / 2), kind, key))
                 break
@@ -2771,7 +2781,7 @@ class BCPolicy(nn.Module):
         enc = spec["encoder"]
         self.image_encoder = ImageEncoder(enc, spec.get("weights"), load_weights) if enc in IMAGE_ENCODERS else None
         z = self.image_encoder.out_dim if self.image_encoder is not None else spec["state_dim"]
-        self.in_dim = z + PROPRIO_DIM
+        self.in_dim = z + PROPRIO_DIM * spec.get("history", 1)     # proprio + its history (04 --history)
         self.register_buffer("in_mean", torch.zeros(self.in_dim))
         self.register_buffer("in_std", torch.ones(self.in_dim))
         if spec["head"] == "mlp":
@@ -2811,6 +2821,18 @@ def chunk_targets(Y, starts, K: int) -> torch.Tensor:
     idx = torch.arange(len(Y))[:, None] + torch.arange(K)                          # T x K
     ends = torch.as_tensor(np.repeat(starts[1:], np.diff(starts)) - 1)            # T: last frame of its episode
     return Y[torch.minimum(idx, ends[:, None])]
+
+
+def with_history(proprio, starts, K: int) -> torch.Tensor:
+    """T x 9 proprio -> T x 9K: each frame's proprio s_t and its change over the last K - 1 steps
+    inside its episode, s_t - s_(t-j) for j = 1..K-1 (a frame before the episode's start counts
+    as the first frame). K = 2 adds the velocity: whether the fingers are still closing, which
+    the expert's lift waits for and one frame does not show."""
+    if K == 1:
+        return proprio
+    first = torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))                # T: first frame of its episode
+    t = torch.arange(len(proprio))
+    return torch.cat([proprio] + [proprio - proprio[torch.maximum(t - j, first)] for j in range(1, K)], 1)
 
 
 def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
@@ -2891,11 +2913,12 @@ class LivePolicy:
         self.resize = model.image_encoder.resize if model.image_encoder is not None else None
         self.privileged = model.spec["encoder"] in PRIVILEGED_STATES
         self.train_folders = list(train_objects)              # state-mlp's one-hot order
-        self.chunk = model.spec.get("chunk", 1)
-        self.state, self.count, self.envs, self.chunks = {}, {}, {}, {}
+        self.chunk, self.history = model.spec.get("chunk", 1), model.spec.get("history", 1)
+        self.state, self.count, self.envs, self.chunks, self.past = {}, {}, {}, {}, {}
 
     def reset(self, slot, env, yaw):
         self.state[slot], self.count[slot], self.envs[slot], self.chunks[slot] = None, 0, env, []
+        self.past[slot] = []                                  # this rollout's earlier proprio (--history)
         if self.privileged:
             self.folders = {**getattr(self, "folders", {}), slot: env.geometry.folder}
 
@@ -2927,6 +2950,13 @@ class LivePolicy:
             images = np.stack([image_from_obs(o) for o in obs_list])
             obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
         s = torch.as_tensor(np.stack([proprio_from_obs(o) for o in obs_list]))  # B x 9
+        if self.history > 1:                                                      # B x 9K, as with_history
+            rows = []
+            for j, i in enumerate(slots):
+                self.past[i] = ([s[j]] + self.past[i])[:self.history]           # newest first
+                rows.append(torch.cat([s[j]] + [s[j] - self.past[i][min(k, len(self.past[i]) - 1)]
+                                                for k in range(1, self.history)]))
+            s = torch.stack(rows)
         acts = []
         for j, i in enumerate(slots):   # row by row: GEMM kernels change their sums with the row
             if self.seq_len:            # count, and an env's rollout must not depend on its batch

@@ -92,3 +92,17 @@ def test_voxels_and_the_rule_follow_the_geometry():
     # rotating the object by 180 deg mirrors the pinch through the object's centre
     mirrored = C.grasp_candidates(solid, math.radians(270))[0]
     assert np.allclose(mirrored.point[:2], -best.point[:2], atol=0.006)
+
+
+def test_the_rule_changes_side_only_twice_per_turn():
+    """One target per state: over a full turn the best pinch of Mug D stays on one side of the
+    centre of mass and jumps to the other only where the handle points along x (twice), and it
+    moves by at most a few mm between yaws 10 deg apart everywhere else. The old bounding-box
+    side test flipped at 6 of these 36 yaws: demos a BC policy averages into the mug's middle."""
+    solid = C.voxelize(C.load_geometry("Mug D"))
+    points = np.stack([C.grasp_candidates(solid, math.radians(y))[0].point for y in range(0, 360, 10)])
+    side = np.sign(points[:, 1])
+    flips = np.flatnonzero(side != np.roll(side, 1))
+    assert len(flips) == 2
+    steps = np.linalg.norm(points - np.roll(points, 1, axis=0), axis=1)
+    assert np.all(np.delete(steps, flips) < 0.008)
