@@ -98,8 +98,10 @@ def parse_args():
                    "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
     p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
                    "temporally ensembled in the loop); 1 = one action (the paper's)")
-    p.add_argument("--history", type=int, default=1, help="MLP: proprio of the last K steps (s_t and s_t - s_(t-j), "
-                   "j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
+    p.add_argument("--history", type=int, default=1, help="MLP: also the change of --history-of over the last K - 1 "
+                   "steps (s_t - s_(t-j), j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
+    p.add_argument("--history-of", choices=list(C.HISTORY_OF), default="gripper", help="--history of the gripper's "
+                   "two joints (whether they still close) or of the whole proprio (shows the arm's last action too)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
@@ -245,7 +247,7 @@ def main():
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
-                grip=args.grip, chunk=args.chunk, history=args.history,
+                grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
@@ -256,7 +258,7 @@ def main():
         raise C.DVKError(f"--history and --chunk count steps: at least 1 (got {args.history}, {args.chunk})")
     if args.history > 1 and args.head != "mlp":
         raise C.DVKError("--history is for the MLP head (the RNN keeps its own memory)")
-    S = C.with_history(S, starts, args.history)                                    # T x 9 * history
+    S = C.with_history(S, starts, args.history, C.HISTORY_OF[args.history_of])     # T x (9 + (K-1) c)
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)

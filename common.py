@@ -2781,7 +2781,7 @@ class BCPolicy(nn.Module):
         enc = spec["encoder"]
         self.image_encoder = ImageEncoder(enc, spec.get("weights"), load_weights) if enc in IMAGE_ENCODERS else None
         z = self.image_encoder.out_dim if self.image_encoder is not None else spec["state_dim"]
-        self.in_dim = z + PROPRIO_DIM * spec.get("history", 1)     # proprio + its history (04 --history)
+        self.in_dim = z + PROPRIO_DIM + (spec.get("history", 1) - 1) * len(history_columns(spec))  # + 04 --history
         self.register_buffer("in_mean", torch.zeros(self.in_dim))
         self.register_buffer("in_std", torch.ones(self.in_dim))
         if spec["head"] == "mlp":
@@ -2823,16 +2823,25 @@ def chunk_targets(Y, starts, K: int) -> torch.Tensor:
     return Y[torch.minimum(idx, ends[:, None])]
 
 
-def with_history(proprio, starts, K: int) -> torch.Tensor:
-    """T x 9 proprio -> T x 9K: each frame's proprio s_t and its change over the last K - 1 steps
-    inside its episode, s_t - s_(t-j) for j = 1..K-1 (a frame before the episode's start counts
-    as the first frame). K = 2 adds the velocity: whether the fingers are still closing, which
-    the expert's lift waits for and one frame does not show."""
+HISTORY_OF = {"gripper": (7, 8), "proprio": tuple(range(PROPRIO_DIM))}   # proprio columns with a history
+
+
+def history_columns(spec: dict) -> tuple:
+    return HISTORY_OF[spec.get("history_of", "gripper")]
+
+
+def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.Tensor:
+    """T x 9 proprio -> T x (9 + (K-1) c): each frame's proprio s_t and the change of its columns
+    `cols` over the last K - 1 steps inside its episode, s_t - s_(t-j) for j = 1..K-1 (a frame
+    before the episode's start counts as the first frame). K = 2 on the gripper's two joints adds
+    their velocity: whether the fingers are still closing, which the expert's lift waits for and
+    one frame does not show. (The whole proprio's history also shows the arm's velocity, i.e. the
+    last action, and a policy then copies it: measured, see the README.)"""
     if K == 1:
         return proprio
     first = torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))                # T: first frame of its episode
-    t = torch.arange(len(proprio))
-    return torch.cat([proprio] + [proprio - proprio[torch.maximum(t - j, first)] for j in range(1, K)], 1)
+    t, c = torch.arange(len(proprio)), list(cols)
+    return torch.cat([proprio] + [proprio[:, c] - proprio[torch.maximum(t - j, first)][:, c] for j in range(1, K)], 1)
 
 
 def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
@@ -2914,6 +2923,7 @@ class LivePolicy:
         self.privileged = model.spec["encoder"] in PRIVILEGED_STATES
         self.train_folders = list(train_objects)              # state-mlp's one-hot order
         self.chunk, self.history = model.spec.get("chunk", 1), model.spec.get("history", 1)
+        self.history_cols = list(history_columns(model.spec))
         self.state, self.count, self.envs, self.chunks, self.past = {}, {}, {}, {}, {}
 
     def reset(self, slot, env, yaw):
@@ -2954,7 +2964,7 @@ class LivePolicy:
             rows = []
             for j, i in enumerate(slots):
                 self.past[i] = ([s[j]] + self.past[i])[:self.history]           # newest first
-                rows.append(torch.cat([s[j]] + [s[j] - self.past[i][min(k, len(self.past[i]) - 1)]
+                rows.append(torch.cat([s[j]] + [(s[j] - self.past[i][min(k, len(self.past[i]) - 1)])[self.history_cols]
                                                 for k in range(1, self.history)]))
             s = torch.stack(rows)
         acts = []

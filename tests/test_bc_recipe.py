@@ -59,34 +59,37 @@ def test_chunk_targets_stay_inside_their_episode():
 
 def test_history_is_the_change_over_the_last_steps_inside_an_episode():
     S = torch.arange(5, dtype=torch.float32)[:, None].repeat(1, 9) ** 2          # frames 0..4, episodes [0,3), [3,5)
-    H = C.with_history(S, np.array([0, 3, 5]), 3)                                  # T x 27
+    H = C.with_history(S, np.array([0, 3, 5]), 3, C.HISTORY_OF["proprio"])        # T x 27
     assert H.shape == (5, 27) and torch.equal(H[:, :9], S)
     assert H[:, 9].tolist() == [0, 1, 3, 0, 7]                                     # s_t - s_(t-1), not across episodes
     assert H[:, 18].tolist() == [0, 1, 4, 0, 7]                                    # s_t - s_(t-2)
+    G = C.with_history(S, np.array([0, 3, 5]), 3)                                  # the gripper's 2 joints only
+    assert G.shape == (5, 13) and torch.equal(G[:, 9:11], H[:, [16, 17]]) and torch.equal(G[:, 11:], H[:, [25, 26]])
     assert torch.equal(C.with_history(S, np.array([0, 5]), 1), S)
 
 
-def test_live_history_equals_the_offline_history():
+@pytest.mark.parametrize("history_of", ["gripper", "proprio"])
+def test_live_history_equals_the_offline_history(history_of):
     """04 trains on with_history(proprio) of the recorded frames; 05's LivePolicy builds the same
     rows step by step from the live observations: equal actions on the same states."""
     env = C.make_env("Mug D", 64, render=False)
-    expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
-    spec = dict(encoder="state", head="mlp", hidden=[32], grip="mse", chunk=1, history=3, state_dim=5)
+    drive = np.random.default_rng(0).uniform(-0.5, 0.5, (12, 4)) * [1, 1, 1, 0] + [0, 0, 0, 1]  # arm moves, fingers close
+    spec = dict(encoder="state", head="mlp", hidden=[32], grip="mse", chunk=1, history=3, history_of=history_of,
+                state_dim=5)
     torch.manual_seed(0)
     model = C.BCPolicy(spec).eval()
     live = C.LivePolicy(model, None, [env.geometry.folder])
     env.set_next_placement(0.3)
     obs = env.reset()
     live.reset(0, env, 0.0)
-    expert.start(C.Plan(0, np.zeros(3), 0.1))
     proprio, poses, live_actions = [], [], []
-    for _ in range(12):
+    for action in drive:
         proprio.append(C.proprio_from_obs(obs))
         poses.append(np.concatenate(env.object_pose()))
         live_actions.append(live.act([obs], [0])[0][0])
-        obs, *_ = env.step(expert.act(obs))
+        obs, *_ = env.step(action)
     env.close()
-    S = C.with_history(torch.as_tensor(np.stack(proprio)), np.array([0, 12]), 3)
+    S = C.with_history(torch.as_tensor(np.stack(proprio)), np.array([0, 12]), 3, C.HISTORY_OF[history_of])
     X = C.object_state(np.stack(poses), env.geometry.folder, [env.geometry.folder])
     with torch.inference_mode():
         offline = model.act(X, S)[0].clamp(-1, 1)
