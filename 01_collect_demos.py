@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -64,25 +65,32 @@ def parse_args():
     p.add_argument("--teleop", choices=["keyboard", "spacemouse"], help="a person drives the arm (robosuite.devices) "
                    "watching the camera; lifts are appended to <out>/<folder>.npz with source=teleop")
     p.add_argument("--teleop-sensitivity", type=float, default=1.0, help="--teleop: the device's position gain")
+    C.add_shard_args(p, "objects (each object's seed is fixed by its place in the whole list)", "episodes")
     p.add_argument("--export-hdf5", nargs="?", const="", metavar="PATH", help="also write each npz as robomimic "
                    "HDF5 beside it (<out>/<folder>.hdf5, or PATH for one object); an existing npz is not recollected")
     return p.parse_args()
 
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,
-                   noise: bool = True):
+                   noise: bool = True, parts: Path | None = None, budget=None):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz.
     Each attempt is rehearsed with the camera off (the expert tries its ranked pinches until one
     lifts); only the pinch that lifted is replayed with the camera on and recorded. MuJoCo is
-    deterministic, so the replay must repeat the rehearsal's actions exactly (checked)."""
+    deterministic, so the replay must repeat the rehearsal's actions exactly (checked).
+    Every finished episode is kept in `parts` with the rng's state after it, so an interrupted
+    collection continues where it stopped and writes the same file as an uninterrupted one.
+    Returns (None, None) when `budget` (--stop-after) ends the run first."""
     rng = np.random.default_rng(seed)
     env = C.make_env(name, image_size=image_size, render=True, seed=seed)
     expert = C.ScriptedExpert(env, rng, noise=noise, tries=3)
     env.action_noise = dart                                      # DART: the executed actions are perturbed
-    images, proprio, actions, poses, starts = [], [], [], [], [0]
-    episodes = {"yaw": [], "xy": [], "grasp_point": [], "grasp_level": [], "grasp_kind": [], "turn_deg": []}
+    ident = dict(seed=seed, image_size=image_size, dart=dart, noise=noise)
+    eps, state = C.load_episodes(parts, ident)                   # an interrupted run's episodes, in order
     attempts, t0, replay_s = 0, time.time(), 0.0
-    while len(starts) - 1 < n_demos and attempts < max_attempts:
+    if state:
+        rng.bit_generator.state, attempts, replay_s = state["rng"], state["attempts"], state["replay_s"]
+        bar.update(len(eps))
+    while len(eps) < n_demos and attempts < max_attempts:
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
         xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
@@ -105,32 +113,35 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         if not lifted or not np.array_equal(np.stack(ep_act), np.stack(rehearsal)):
             raise C.DVKError(f"the camera replay of a rehearsed {name!r} episode (yaw {np.degrees(yaw):.1f} deg) "
                              "differs from its rehearsal; the simulation is not deterministic here")
-        images += ep_img
-        proprio += ep_pro
-        actions += ep_act
-        poses += ep_pose
-        starts.append(len(images))
-        for k, v in zip(episodes, (yaw, xy, plan.grasp.point, plan.grasp.level, plan.grasp.kind, np.degrees(plan.turn))):
-            episodes[k].append(v)
+        eps.append(dict(images=np.stack(ep_img).astype(np.uint8), proprio=np.stack(ep_pro), actions=np.stack(ep_act),
+                        object_pose=np.stack(ep_pose), yaw=yaw, xy=xy, grasp_point=plan.grasp.point,
+                        grasp_level=plan.grasp.level, grasp_kind=plan.grasp.kind, turn_deg=np.degrees(plan.turn)))
+        C.save_episode(parts, len(eps) - 1, eps[-1], dict(ident=ident, rng=rng.bit_generator.state,
+                                                         attempts=attempts, replay_s=replay_s))
         bar.update(1)
-        bar.set_postfix(attempts=attempts, frames=len(images))
+        bar.set_postfix(attempts=attempts, frames=sum(len(e["actions"]) for e in eps))
+        if budget is not None and budget.spend() and len(eps) < n_demos:
+            env.close()
+            return None, None
     seconds = time.time() - t0
     render_s, step_s = time_one_render(env, image_size), time_one_step(env)
     env.close()
+    episodes = {k: [e[k] for e in eps] for k in C.EPISODE_FIELDS}
     kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
     kinds["turned first"] = int(np.count_nonzero(episodes["turn_deg"]))
-    stats = dict(attempts=attempts, successes=len(starts) - 1, frames=len(images), seconds=seconds,
+    frames = sum(len(e["actions"]) for e in eps)
+    stats = dict(attempts=attempts, successes=len(eps), frames=frames, seconds=seconds,
                  render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds,
-                 replay_ms=1000 * replay_s / max(len(images), 1))
+                 replay_ms=1000 * replay_s / max(frames, 1))
     if stats["successes"] == 0:
         raise C.DVKError(f"the expert lifted {name!r} in none of {attempts} attempts; nothing was written")
     arrays = dict(
-        images=np.stack(images).astype(np.uint8), proprio=np.stack(proprio), actions=np.stack(actions),
-        object_pose=np.stack(poses), episode_starts=np.asarray(starts, dtype=np.int64),
+        **{k: np.concatenate([e[k] for e in eps]) for k in ("images", "proprio", "actions", "object_pose")},
+        episode_starts=np.cumsum([0] + [len(e["actions"]) for e in eps]).astype(np.int64),
         yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
         grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_), turn_deg=np.asarray(episodes["turn_deg"]),
-        source=np.full(len(starts) - 1, "scripted"), seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
+        source=np.full(len(eps), "scripted"), seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
         control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec())))
     return arrays, stats
 
@@ -225,7 +236,7 @@ def main():
     folders = [C.resolve_object(n).name for n in names]         # unknown names fail here, before any work
     if args.ceiling:
         C.ensure_writable_dir(args.results)
-        measure_ceiling(names, args.ceiling_yaws, args.results, args.seed, args.force)
+        measure_ceiling([n for _, n in C.shard_of(names, args.shard)], args.ceiling_yaws, args.results, args.seed, args.force)
         return
     out = C.ensure_writable_dir(args.out)
     if args.teleop:                                              # a person's demos (common.record_teleop)
@@ -237,18 +248,27 @@ def main():
     n_demos = args.demos or preset["demos"]
     image_size = args.image_size or preset["image_size"]
     C.seed_everything(args.seed)
-    summary = []
-    for i, (name, folder) in enumerate(zip(names, folders)):
-        path = out / f"{folder}.npz"
+    summary, budget = [], C.WorkBudget(args.stop_after)
+    for i, (name, folder) in C.shard_of(list(zip(names, folders)), args.shard):   # seed from i: any shard, same file
+        path, parts = out / f"{folder}.npz", C.episodes_dir(out, folder)
         if path.exists() and not args.force:
             print(f"{path} exists, skipping {name!r} (pass --force to recollect)")
             continue
+        if args.force and parts.exists():
+            shutil.rmtree(parts)
         with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
             arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
-                                           args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise)
+                                           args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise, parts, budget)
+        if arrays is None:
+            print(f"{C.display_name(folder)}: {C.STOPPED} (episodes so far in {parts})")
+            break
         C.save_npz_atomic(path, **arrays)
+        shutil.rmtree(parts, ignore_errors=True)
         contact_sheet(arrays, out / f"{folder}_contact.png")
         summary.append((C.display_name(folder), stats))
+        if budget.spent:
+            print(C.STOPPED)
+            break
     for name, s in summary:
         print(f"{name:>12}: {s['attempts']} attempts, {s['successes']} successes, {s['frames']} frames, "
               f"{s['seconds']:.0f} s ({1000 * s['seconds'] / max(s['frames'], 1):.0f} ms/frame; "

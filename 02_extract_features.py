@@ -50,6 +50,7 @@ def parse_args():
     p.add_argument("--threads", type=int, help="CPU threads for torch; default: torch's (all cores). Use fewer "
                    "when other jobs share the cores: a busy core stalls every parallel op")
     p.add_argument("--force", action="store_true", help="recompute objects whose features already exist")
+    C.add_shard_args(p, "objects")
     return p.parse_args()
 
 
@@ -97,6 +98,7 @@ def main():
     names = [C.canonical_name(n) for n in C.demo_objects(args.demos, args.objects)   # an .hdf5: its object
              or C.PRESETS[args.preset]["objects"]]
     folders = [C.known_folder(n) for n in names]
+    names, folders = [n for _, n in C.shard_of(names, args.shard)], [f for _, f in C.shard_of(folders, args.shard)]
     image_size = args.image_size or C.PRESETS[args.preset]["vit_image_size"]
     dtype = DTYPES[args.dtype]
     if args.threads:

@@ -19,7 +19,8 @@ like paper Fig. 3) and one reference's cosine-similarity heatmap over several ob
 Writes features/references.npz (--out):
     reference_features float32 m x 384   the kept centroids f_k, ranked by votes
     kept int64 m (cluster ids), votes int64 M, centroids float32 M x 384, cluster_sizes int64 M,
-    M, m, tau, backbone, grid, image_size, objects, frames (J), every, inertia, kmeans_seconds
+    M, m, tau, backbone, grid, image_size, objects, frames (J), every, inertia, kmeans_seconds,
+    matmul_dtype (bf16 / fp32: K-Means' matmuls, --matmul-dtype)
 and features/figures/keypoints.png, features/figures/similarity.png (--figures; intra:
 features/references_intra<k>.npz and features/figures_intra<k>/).
 """
@@ -55,6 +56,7 @@ def parse_args():
     p.add_argument("--every", type=int, help="use every k-th frame of each object for the bag; default: the preset's")
     p.add_argument("--iters", type=int, default=20, help="K-Means Lloyd iterations (at most)")
     p.add_argument("--seed", type=int, default=0, help="K-Means seed (k-means++ draws)")
+    C.add_matmul_dtype_arg(p)
     p.add_argument("--figure-frames", type=int, default=4, help="frames per object in the keypoint figure")
     p.add_argument("--heatmap-objects", nargs="+", help="objects of the similarity figure (need features and demos); "
                    "default: the training objects")
@@ -274,6 +276,7 @@ def draw_similarity(names, folders, feats, ref, ref_rank, images_of, path):
 def main():
     # 1. settings
     args = parse_args()
+    C.set_matmul_dtype(args.matmul_dtype)
     intra = args.benchmark == "intra"
     fold = C.intra_fold(args.fold) if intra else None
     names = args.objects or (fold["train"] if intra else C.PRESETS[args.preset]["objects"])
@@ -320,7 +323,8 @@ def main():
                       M=np.int64(args.M), m=np.int64(args.m), tau=np.float64(args.tau),
                       backbone=np.str_(backbone), grid=np.int64(N), image_size=np.int64(image_size),
                       objects=np.array(folders), frames=np.int64(J), every=np.int64(every),
-                      inertia=np.float64(res.inertia), kmeans_seconds=np.float64(seconds), seed=np.int64(args.seed))
+                      inertia=np.float64(res.inertia), kmeans_seconds=np.float64(seconds), seed=np.int64(args.seed),
+                      matmul_dtype=np.str_(C.matmul_dtype_name()))
     print(f"wrote {args.out}")
 
     # 6. figures: keypoints on demo frames (Fig. 3), one reference's similarity across objects (Fig. 1)

@@ -107,6 +107,14 @@ def parse_args():
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads; 1 is fastest when other jobs share "
                    "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, minibatches, crops and rollouts")
+    # many runs in one invocation, in shards, resumed per epoch (common.py "Shards and resume")
+    p.add_argument("--seeds", type=int, nargs="+", help="train one run per seed (overrides --seed)")
+    p.add_argument("--folds", type=int, nargs="+", help="intra: one run per fold (overrides --fold)")
+    p.add_argument("--methods", nargs="+", help="one run per method id (dvk-mlp, scratch-rnn, ...; overrides "
+                   "--encoder/--head; an M/m ablation reads features/references_M<M>m<m>.npz unless --references)")
+    C.add_shard_args(p, "runs (folds x seeds x methods)", "epochs")
+    p.add_argument("--force", action="store_true", help="train from epoch 1 even if runs/<name>/resume.pt holds this run")
+    C.add_matmul_dtype_arg(p)
     return p.parse_args()
 
 
@@ -210,8 +218,29 @@ def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
 
 
 def main():
-    # 1. settings and seeding
+    """One run per fold x seed x method (the defaults: one), this shard's share of them."""
     args = parse_args()
+    runs = [dict(fold=f, seed=s, encoder=e, head=h, references=r)
+            for f in (args.folds or [args.fold]) for s in (args.seeds or [args.seed])
+            for e, h, r in ([(args.encoder, args.head, args.references)] if not args.methods else
+                            [method_args(mid, args.references) for mid in args.methods])]
+    budget = C.WorkBudget(args.stop_after)
+    for _, run in C.shard_of(runs, args.shard):
+        train(argparse.Namespace(**{**vars(args), **run}), budget)
+        if budget.spent:
+            print(C.STOPPED)
+            return
+
+
+def method_args(mid: str, references: Path | None) -> tuple:
+    """(encoder, head, references) of a method id; an M/m ablation trains on its own references."""
+    enc, head, M, m = C.parse_method(mid)
+    return enc, head, references or (Path(f"features/references_M{M}m{m}.npz") if M else None)
+
+
+def train(args, budget):
+    # 1. settings and seeding
+    C.set_matmul_dtype(args.matmul_dtype)
     image = args.encoder in C.IMAGE_ENCODERS
     cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
            **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
@@ -255,7 +284,7 @@ def main():
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
-                vit_dtype=getattr(args, "vit_dtype", "bf16"), camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
+                vit_dtype=getattr(args, "vit_dtype", "bf16"), matmul_dtype=args.matmul_dtype, camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 
@@ -268,8 +297,11 @@ def main():
 
     # 5. training loop: eq. 3 (MSE) or the GMM's NLL; every eval_every epochs a rollout check, keep the best
     gen = torch.Generator().manual_seed(args.seed)
-    log, best, t0 = [], None, time.time()
-    bar = C.progress(range(1, cfg["epochs"] + 1), desc="epochs")
+    resume_key = dict(spec=spec, frames=len(X), **{k: v for k, v in meta.items() if k not in ("references", "config")},
+                      config={k: v for k, v in meta["config"].items() if k != "epochs"})
+    log, best = C.resume_training(run_dir, resume_key, model, opt, gen, fresh=args.force)   # after its last epoch
+    t0 = time.time() - (log[-1]["seconds"] if log else 0.0)
+    bar = C.progress(range(len(log) + 1, cfg["epochs"] + 1), desc="epochs")
     for epoch in bar:
         losses = []
         for _ in range(cfg["steps"]):
@@ -295,12 +327,18 @@ def main():
         write_log(run_dir / "train_log.jsonl", log)
         if check:
             C.write_check_curve(run_dir, log, best["epoch"])
+        C.save_training_state(run_dir, resume_key, model, opt, gen, log, best)     # resume.pt: epoch by epoch
         bar.set_postfix(loss=f"{entry['loss']:.4f}", **({"success": entry["success"]} if check else {}))
+        if budget.spend() and epoch < cfg["epochs"]:
+            break
 
     # 6. summary
     for envs in envs_by_object.values():
         for e in envs:
             e.close()
+    if len(log) < cfg["epochs"]:
+        print(f"{name}: stopped after epoch {len(log)} of {cfg['epochs']}; its state is in {run_dir / C.RESUME_FILE}")
+        return
     print(f"loss {log[0]['loss']:.4f} (epoch 1) -> {log[-1]['loss']:.4f} (epoch {len(log)}) in "
           f"{time.time() - t0:.0f} s; kept epoch {best['epoch']} "
           f"({'success %.1f %%' % (100 * best['success']) if 'success' in best else 'not rolled out'})"

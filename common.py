@@ -104,10 +104,20 @@ def write_atomic(path: Path, write) -> None:
         raise
 
 
+NPZ_DATE = (1980, 1, 1, 0, 0, 0)    # the date of every entry of our .npz files (the zip format's earliest)
+
+
 def save_npz_atomic(path: Path, **arrays) -> None:
+    """np.savez's layout (an uncompressed zip64 of .npy files, np.load reads it), except that every
+    entry is dated NPZ_DATE: np.savez stamps the wall clock into the zip, so two runs that computed
+    the same arrays wrote different bytes. Same arrays -> same file, byte for byte."""
     def write(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+            for k, v in arrays.items():
+                info = zipfile.ZipInfo(f"{k}.npy", date_time=NPZ_DATE)
+                info.external_attr = 0o600 << 16                  # -rw------- as np.savez's entries
+                with z.open(info, "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
     write_atomic(path, write)
 
 
@@ -2059,25 +2069,36 @@ class KMeansResult:
     reseeded: int            # empty clusters re-seeded from the farthest points, over all iterations
 
 
-_MATMUL_DTYPE = None
+# The dtype of K-Means' assignment matmuls (stage 03) and of the image encoders' autocast (04, 05):
+# an explicit option (--matmul-dtype) with a fixed default, recorded in references.npz, policy.pt
+# and the results JSON. (It used to be picked by timing both dtypes on the machine at hand, so a
+# busy machine could give other references than an idle one.) bf16 is ~1.8x faster on CPUs with
+# AMX / AVX512-BF16 (tests/bench_vision.py); K-Means rescores bf16's near-ties in float32.
+MATMUL_DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
+MATMUL_DTYPE_DEFAULT = "bf16"
+_MATMUL_DTYPE = None                # None: the default; set_matmul_dtype (or a benchmark) sets it
 
 
-def _fast_matmul_dtype():
-    """bfloat16 if this CPU multiplies it faster than float32 (AMX / AVX512-BF16), else float32."""
+def current_matmul_dtype() -> torch.dtype:
+    return _MATMUL_DTYPE or MATMUL_DTYPES[MATMUL_DTYPE_DEFAULT]
+
+
+def matmul_dtype_name() -> str:
+    return {v: k for k, v in MATMUL_DTYPES.items()}[current_matmul_dtype()]
+
+
+def set_matmul_dtype(name: str) -> str:
+    """Set the process's matmul dtype by name ('bf16' / 'fp32'); returns the name."""
     global _MATMUL_DTYPE
-    if _MATMUL_DTYPE is None:
-        g = torch.Generator().manual_seed(0)        # its own generator: probing must not shift the global seed
-        a, b = torch.randn(4096, 384, generator=g), torch.randn(384, 128, generator=g)
-        best = {}
-        for dt in (torch.float32, torch.bfloat16):
-            A, B = a.to(dt), b.to(dt)
-            A @ B
-            t = time.perf_counter()
-            for _ in range(3):
-                A @ B
-            best[dt] = time.perf_counter() - t
-        _MATMUL_DTYPE = min(best, key=best.get)
-    return _MATMUL_DTYPE
+    if name not in MATMUL_DTYPES:
+        raise DVKError(f"matmul dtype {name!r} is not one of {', '.join(MATMUL_DTYPES)}")
+    _MATMUL_DTYPE = MATMUL_DTYPES[name]
+    return name
+
+
+def add_matmul_dtype_arg(p) -> None:
+    p.add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default=MATMUL_DTYPE_DEFAULT,
+                   help="dtype of K-Means' matmuls and the image encoders' autocast (recorded in the outputs)")
 
 
 def _best_centroid(xn, xl, C, chunk, exact=False):
@@ -2128,8 +2149,8 @@ def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_c
     Seeding: k-means++ on a random subset of min(n, 256 k) rows, as faiss subsamples: seeding over
     all n rows would cost k full passes. init_centroids (k x d) skips it. bar: a progress bar over
     the Lloyd iterations (stage 03 shows it).
-    Lloyd: assignment by a chunked matmul (chunk rows at a time; bf16 where the CPU is faster at
-    it, see _fast_matmul_dtype), centroid = normalised sum of its points; stops early when no label
+    Lloyd: assignment by a chunked matmul (chunk rows at a time; in matmul_dtype, default the
+    process's current_matmul_dtype()), centroid = normalised sum of its points; stops early when no label
     changes. Empty clusters are re-seeded from the points farthest from their centroid.
     Memory: one float32 normalised copy of x (+ a bf16 copy): 1M x 384 -> 1.5 GB + 0.8 GB.
     inertia = sum over points of (1 - cos(point, assigned centroid)), for the final centroids.
@@ -2150,7 +2171,7 @@ def kmeans(x, k: int, iters: int = 20, seed: int = 0, chunk: int = 16384, init_c
             raise DVKError("kmeans: the features contain NaN or inf; re-extract them "
                            "(e.g. in float32) before clustering")
         xi.div_(norm.clamp_min(1e-12))
-    dt = matmul_dtype or _fast_matmul_dtype()
+    dt = matmul_dtype or current_matmul_dtype()
     xl = xn if dt == torch.float32 else xn.to(dt)           # n x d in the matmul dtype
     gen = torch.Generator().manual_seed(seed)
 
@@ -2675,9 +2696,9 @@ class ImageEncoder(nn.Module):
         # (x / 255 - mean) / std in one op; permute(0, 3, 1, 2) of B x S x S x 3 is a channels_last view
         scale, shift = 1.0 / (255.0 * self.std), -self.mean / self.std           # 1 x 3 x 1 x 1
         x = torch.addcmul(shift, x.permute(0, 3, 1, 2).float(), scale)            # B x 3 x S x S
-        # bf16 autocast (weights and gradients stay fp32): ResNet-18 forward + backward on a batch of
-        # 32 runs ~1.8x faster on this CPU (tests/bench_vision.py --train)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=_fast_matmul_dtype() == torch.bfloat16):
+        # bf16 autocast by default (weights and gradients stay fp32; --matmul-dtype): ResNet-18 forward
+        # + backward on a batch of 32 runs ~1.8x faster on this CPU (tests/bench_vision.py --train)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=current_matmul_dtype() == torch.bfloat16):
             if self.frozen_trunk():
                 with torch.no_grad():
                     self.trunk.eval()                # frozen BN statistics too
@@ -3371,3 +3392,528 @@ def _collect_steps(envs, chunk, obs, pending, asyn) -> list:
         if not r.success:
             still.append(i)
     return still
+
+
+# ---------------------------------------------------------------------------------------------
+# Shards and resume: a stage's work in disjoint parts, on many processes or machines, and
+# picked up again where an interrupted run stopped (README "Shards, resume and many machines")
+# ---------------------------------------------------------------------------------------------
+# Each long stage cuts its work into units that do not depend on one another (01 and 02: objects;
+# 04: runs, folds x seeds x methods; 05: rollouts, object x seed x yaw), in a fixed order, and
+# `--shard i/n` runs the units at positions i-1, i-1+n, i-1+2n, ... A unit's seed comes from its
+# place in the whole list, never from the shard, so any split writes the same results. Resume:
+# 01 keeps every finished episode (<out>/<folder>.episodes/), 02 every object, 04 every epoch
+# (runs/<name>/resume.pt), 05 every rollout (results/<stem>.parts/); `--stop-after K` ends an
+# invocation after K new units (episodes, epochs, rollouts) as an interruption would, to cut a
+# run into time-limited jobs. The tests interrupt runs with it.
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'2/4' -> (2, 4): the second of four parts, 1-based like SLURM_ARRAY_TASK_ID=1..4 or GNU parallel's {#}."""
+    import argparse
+
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+    if not m or not 1 <= int(m[1]) <= int(m[2]):
+        raise argparse.ArgumentTypeError(f"--shard takes I/N with 1 <= I <= N (e.g. 2/4), got {text!r}")
+    return int(m[1]), int(m[2])
+
+
+def add_shard_args(p, units: str, stop_units: str | None = None) -> None:
+    """--shard I/N over `units`; --stop-after K (`stop_units`: what one unit of resumable work is)."""
+    p.add_argument("--shard", type=parse_shard, default=(1, 1), metavar="I/N",
+                   help=f"run only the I-th of N disjoint parts of the {units} (1 <= I <= N; README 'Shards')")
+    if stop_units:
+        p.add_argument("--stop-after", type=int, metavar="K", help=f"end after K new {stop_units} (the state is "
+                       "kept; the same command continues); for time-limited jobs")
+
+
+def shard_of(items, shard: tuple[int, int]) -> list:
+    """The (position, item) pairs of shard (i, n): positions i-1, i-1+n, ... of the whole list."""
+    i, n = shard
+    return [(k, x) for k, x in enumerate(items) if k % n == i - 1]
+
+
+class WorkBudget:
+    """--stop-after K: how many new units this invocation may still do (None: no limit)."""
+
+    def __init__(self, k: int | None):
+        if k is not None and k < 1:
+            raise DVKError(f"--stop-after must be >= 1, got {k}")
+        self.left = k
+
+    def spend(self, n: int = 1) -> bool:
+        """Count n finished units; True once the budget is used up (the caller stops)."""
+        if self.left is not None:
+            self.left -= n
+        return self.spent
+
+    @property
+    def spent(self) -> bool:
+        return self.left is not None and self.left <= 0
+
+
+STOPPED = "stopped by --stop-after; run the same command again (without it) to continue"
+
+
+# --- 01: finished episodes of an interrupted collection ----------------------------------------
+
+EPISODE_FIELDS = ("yaw", "xy", "grasp_point", "grasp_level", "grasp_kind", "turn_deg")   # one value per episode
+
+
+def episodes_dir(out: Path, folder: str) -> Path:
+    """Where 01 keeps an unfinished object's episodes: <out>/<folder>.episodes/ep<e>.npz (deleted
+    once <out>/<folder>.npz is written)."""
+    return Path(out) / f"{folder}.episodes"
+
+
+def save_episode(parts: Path, e: int, episode: dict, state: dict) -> None:
+    """Episode e (its frames T_e x ..., its EPISODE_FIELDS) and the collector's state after it
+    (rng: the numpy Generator's state, attempts, ...; JSON) as parts/ep<e>.npz (parts None: not kept)."""
+    if parts is None:
+        return
+    save_npz_atomic(Path(parts) / f"ep{e:05d}.npz", state=np.str_(json.dumps(state)),
+                    **{k: np.asarray(v) for k, v in episode.items()})
+
+
+def load_episodes(parts: Path, ident: dict) -> tuple[list[dict], dict | None]:
+    """The episodes an interrupted collection saved, in order, and the state after the last one;
+    ([], None) when there are none or they were made with other settings (`ident`: seed, image
+    size, noise, ...; then they are deleted and the object starts afresh)."""
+    files = sorted(Path(parts).glob("ep*.npz")) if parts is not None and Path(parts).is_dir() else []
+    episodes, state = [], None
+    for e, f in enumerate(files):
+        d = load_npz(f, f"rm -r {parts}")
+        state = json.loads(str(d.pop("state")))
+        if f.name != f"ep{e:05d}.npz" or state.get("ident") != ident:
+            print(f"{parts}: made with other settings or incomplete ({f.name}); collecting this object afresh")
+            shutil.rmtree(parts)
+            return [], None
+        episodes.append({k: (v.item() if k in EPISODE_FIELDS and v.ndim == 0 else v) for k, v in d.items()})
+    return episodes, state
+
+
+# --- 04: the training state after every epoch ---------------------------------------------------
+
+RESUME_FILE = "resume.pt"
+
+
+def _same_config(a: dict, b: dict) -> bool:
+    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
+def save_training_state(run_dir: Path, config: dict, model, opt, gen: torch.Generator, log: list, best) -> None:
+    """runs/<name>/resume.pt, atomically after every epoch: the weights, Adam's moments, every RNG
+    (minibatch generator, torch, numpy, python), the log and the kept checkpoint's entry."""
+    blob = dict(config=config, model=model.state_dict(), opt=opt.state_dict(), gen=gen.get_state(),
+                torch_rng=torch.get_rng_state(), numpy_rng=np.random.get_state(), python_rng=random.getstate(),
+                log=log, best=best)
+    write_atomic(Path(run_dir) / RESUME_FILE, lambda tmp: torch.save(blob, tmp))
+
+
+def resume_training(run_dir: Path, config: dict, model, opt, gen: torch.Generator, fresh: bool = False):
+    """(log, best) of the epochs an earlier run of this config finished, with the model, the
+    optimizer and every RNG restored to their state after its last epoch; ([], None) when there is
+    no resume.pt, it holds another config, or fresh. Epochs then continue as if never stopped."""
+    path = Path(run_dir) / RESUME_FILE
+    if fresh or not path.exists():
+        return [], None
+    try:
+        blob = torch.load(path, weights_only=False)
+    except Exception as e:                              # noqa: BLE001 (a cut file: start afresh)
+        print(f"{path} is unreadable ({type(e).__name__}); training from epoch 1")
+        return [], None
+    if not _same_config(blob["config"], config):
+        diff = sorted(k for k in set(config) | set(blob["config"]) if not _same_config(
+            {k: config.get(k)}, {k: blob["config"].get(k)}))
+        print(f"{path} holds a run with other settings ({', '.join(diff)}); training from epoch 1")
+        return [], None
+    model.load_state_dict(blob["model"])
+    opt.load_state_dict(blob["opt"])
+    gen.set_state(blob["gen"])
+    torch.set_rng_state(blob["torch_rng"])
+    np.random.set_state(blob["numpy_rng"])
+    random.setstate(blob["python_rng"])
+    print(f"{path}: resuming after epoch {len(blob['log'])}")
+    return blob["log"], blob["best"]
+
+
+# --- 05: rollouts per shard, merged into the results ---------------------------------------------
+
+def parts_dir(json_path: Path) -> Path:
+    """results/<stem>.parts/: one shard<i>of<n>.json per shard, every finished rollout in it."""
+    return Path(json_path).with_suffix(".parts")
+
+
+def yaw_index(yaw_deg: float, n: int) -> int:
+    """The position of an even_yaws(n) yaw (rollout j has yaw j * 360 / n)."""
+    return int(round(yaw_deg * n / 360.0)) % n
+
+
+def rollout_units(objects: list[str], seeds: list[int], n: int) -> list[tuple[str, int, int]]:
+    """Every rollout of a method's evaluation in a fixed order: (object key, seed, yaw index)."""
+    return [(key, s, j) for key in objects for s in seeds for j in range(n)]
+
+
+def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> dict:
+    """{(key, seed, j): rollout dict} of every rollout already in results/<stem>.json (unless not
+    with_json) and its parts made with this config (rollouts, horizon); parts are read after the
+    JSON, older first, so a later rerun (--force) wins."""
+    done = {}
+    sources = ([json_path] if with_json and Path(json_path).exists() else []) + sorted(
+        parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime)
+    for p in sources:
+        d = load_json(p, f"rm {p}")
+        if {k: d.get(k) for k in config} != config:
+            continue
+        for key, e in d.get("objects", {}).items():
+            for s, rs in e.get("seeds", {}).items():
+                for r in rs:
+                    done[key, int(s), yaw_index(r["yaw_deg"], config["rollouts"])] = r
+    return done
+
+
+class ShardPart:
+    """This shard's rollouts (results/<stem>.parts/shard<i>of<n>.json), rewritten atomically after
+    every lockstep batch: {config, objects: {key: {name, folder, group, role, seeds: {seed:
+    [rollouts]}, timing}}}."""
+
+    def __init__(self, json_path: Path, shard: tuple[int, int], header: dict, fresh: bool):
+        self.path = ensure_writable_dir(parts_dir(json_path)) / f"shard{shard[0]}of{shard[1]}.json"
+        old = load_json(self.path, f"rm {self.path}") if self.path.exists() and not fresh else {}
+        same = all(old.get(k) == header[k] for k in ("rollouts", "horizon"))
+        self.data = dict(header, objects=old.get("objects", {}) if same else {})
+
+    def add(self, key: str, info: dict, seed: int, rollouts: list[dict], timing: dict | None = None) -> None:
+        e = self.data["objects"].setdefault(key, dict(info, seeds={}))
+        e["seeds"].setdefault(str(seed), []).extend(rollouts)
+        if timing:
+            t = e.setdefault("timing", {})
+            for k, v in timing.items():
+                t[k] = round(t.get(k, 0) + v, 2) if k in ("env_steps", "wall_s", "loop_s", "vit_s") else v
+        save_json_atomic(self.path, self.data)
+
+
+def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
+    """results/<stem>.json from whatever exists: the JSON itself, then every shard's part (later
+    parts win). header: benchmark, method, preset, rollouts, horizon, seeds, ...; plan: {key:
+    entry info} of the objects this run knows (an object without assets has 'missing'). An object
+    with rollouts still to do gets 'incomplete': 'k of n rollouts' (the table lists it and leaves
+    it out of the averages). Serialised by a lock file, so shards that finish together merge in turn."""
+    import fcntl
+
+    config = {k: header[k] for k in ("rollouts", "horizon")}
+    with open(ensure_writable_dir(parts_dir(json_path)) / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        old = load_json(json_path, f"rm {json_path}") if Path(json_path).exists() else {}
+        same = {k: old.get(k) for k in (*config, "seeds")} == {**config, "seeds": header["seeds"]}
+        objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete")}
+                   for k, e in (old.get("objects", {}) if same else {}).items()}
+        timing, extra = {}, {}
+        for p in sorted(parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime):
+            d = load_json(p, f"rm {p}")
+            if {k: d.get(k) for k in config} == config:
+                extra.update({k: v for k, v in d.items() if k != "objects"})      # e.g. the dtypes
+                for key, e in d["objects"].items():
+                    objects.setdefault(key, {f: v for f, v in e.items() if f not in ("seeds", "timing")})
+                    if "timing" in e:
+                        timing.setdefault(key, []).append(e["timing"])
+        for key, info in plan.items():
+            objects[key] = {**objects.get(key, {}), **info}
+            if "missing" not in info:
+                objects[key].pop("missing", None)
+        done = finished_rollouts(json_path, config, with_json=same)
+        n_all = header["rollouts"] * len(header["seeds"])
+        for key, e in objects.items():
+            if "missing" in e:
+                continue
+            e["seeds"] = {str(s): [done[key, s, j] for j in range(header["rollouts"]) if (key, s, j) in done]
+                          for s in header["seeds"]}
+            k = sum(len(v) for v in e["seeds"].values())
+            if k < n_all:
+                e["incomplete"] = f"{k} of {n_all} rollouts"
+            if key in timing:
+                e["timing"] = merge_timing(timing[key])
+        results = {**(old if same else {}), **extra, **header, "objects": objects}
+        save_json_atomic(json_path, results)
+    return results
+
+
+def merge_timing(ts: list[dict]) -> dict:
+    """One object's timing over its shards: seconds and env steps summed, the rates recomputed."""
+    t = dict(ts[-1])
+    for k in ("env_steps", "wall_s", "loop_s", "vit_s"):
+        t[k] = round(sum(x.get(k, 0) for x in ts), 2)
+    t["steps_per_s"] = round(t["env_steps"] / t["loop_s"], 3) if t["loop_s"] else None
+    t["vit_only_steps_per_s"] = round(t["env_steps"] / t["vit_s"], 3) if t.get("vit_s") else None
+    return t
+
+
+# ---------------------------------------------------------------------------------------------
+# Benchmark tables and plots (05_evaluate.py; paper Tables I-III, Figs. 3-5)
+# ---------------------------------------------------------------------------------------------
+
+class Rate(NamedTuple):
+    """One table cell: per-seed success rates (S,) and the pooled lifts k of n rollouts."""
+    seeds: np.ndarray
+    k: int
+    n: int
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.seeds))
+
+    @property
+    def interval(self) -> tuple[float, float]:          # 95% Wilson over the pooled rollouts
+        return wilson(self.k, self.n)
+
+
+def rate_of(entry) -> Rate:
+    """An object's Rate over every seed's rollouts (seeds without any yet left out)."""
+    rs = [x for x in entry["seeds"].values() if x]
+    return Rate(np.array([np.mean([r["success"] for r in x]) for x in rs]),
+                sum(r["success"] for x in rs for r in x), sum(len(x) for x in rs))
+
+
+def ceiling_cell(folder: str, ceiling: dict) -> str:
+    if folder in ceiling:
+        c = ceiling[folder]
+        return f"{100 * c['rate']:.1f} ({len(c['yaws_deg'])} yaws)"
+    if folder not in available_folders():
+        return "n/a (no asset)"
+    return "not measured"
+
+
+def fmt_cell(rate: Rate) -> str:
+    """'40.0 (4/10, 17-69)': mean % (± std over seeds when several), lifts k/n, 95% Wilson interval %."""
+    lo, hi = rate.interval
+    sd = f" ± {100 * np.std(rate.seeds):.1f}" if len(rate.seeds) > 1 else ""
+    return f"{100 * rate.mean:.1f}{sd} ({rate.k}/{rate.n}, {100 * lo:.0f}-{100 * hi:.0f})"
+
+
+def counted(e: dict) -> bool:
+    """An object in the averages: it has assets and all its rollouts (no 'missing', no 'incomplete')."""
+    return "missing" not in e and "incomplete" not in e
+
+
+def result_cell(e: dict) -> str:
+    if "missing" in e:
+        return f"missing ({e['missing']})"
+    if "incomplete" in e:
+        return (fmt_cell(rate_of(e)) + ", " if any(e["seeds"].values()) else "") + f"incomplete ({e['incomplete']})"
+    return fmt_cell(rate_of(e))
+
+
+def role_averages(results: dict) -> dict:
+    """{role: Rate} of one method: per-seed mean over that role's counted objects, lifts pooled."""
+    per = {}
+    for e in results["objects"].values():
+        if counted(e):
+            per.setdefault(e["role"], []).append(rate_of(e))
+    return {r: Rate(np.mean([x.seeds for x in v], axis=0), sum(x.k for x in v), sum(x.n for x in v))
+            for r, v in per.items()}
+
+
+def object_label(e: dict) -> str:
+    return e["name"] + (f" ({e['group']})" if e["group"].startswith("fold") else "")
+
+
+def write_markdown(path: Path, lines: list) -> None:
+    write_atomic(path, lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+
+
+def write_table(path: Path, results: dict, ceiling: dict) -> None:
+    """Markdown in the paper's format (Tables I-II): Train rows, Test rows, Train Avg., OOD Avg."""
+    col = "Scripted expert" if results["benchmark"] == "expert" else method_label(results["method"])
+    lines = [f"# {results['benchmark']} benchmark: {col}, preset {results['preset']}", "",
+             f"Success rate (%) over {results['rollouts']} rollouts per object and seed (yaw swept over 360°), "
+             f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}; in brackets the lifts over all "
+             f"rollouts and their 95% Wilson interval (%). "
+             f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",
+             "", f"| Split | Object | {col} | Expert ceiling |", "|---|---|---|---|"]
+    for role, label in (("train", "Train"), ("test", "Test")):
+        for e in sorted(results["objects"].values(), key=lambda e: e["group"]):     # intra: fold by fold
+            if e["role"] == role:
+                lines.append(f"| {label} | {object_label(e)} | {result_cell(e)} | {ceiling_cell(e['folder'], ceiling)} |")
+    n = {r: sum(e["role"] == r and counted(e) for e in results["objects"].values()) for r in ("train", "test")}
+    for role, avg in role_averages(results).items():
+        label = "Train Avg." if role == "train" else "Out-Of-Distribution Avg."
+        lines.append(f"| {label} | ({n[role]} object{'s' if n[role] != 1 else ''}) | {fmt_cell(avg)} | |")
+    missing = [e["name"] for e in results["objects"].values() if "missing" in e]
+    lines += ["", f"Missing (not evaluated, not in the averages): {', '.join(missing) if missing else 'none'}.", ""]
+    todo = [f"{e['name']} ({e['incomplete']})" for e in results["objects"].values() if "incomplete" in e]
+    if todo:                                      # shards or an interrupted run still to finish
+        lines += [f"Incomplete (rollouts still to run, not in the averages): {', '.join(todo)}.", ""]
+    write_markdown(path, lines)
+
+
+def load_methods(out: Path, bench: str) -> dict:
+    """{method: results} of every method evaluated on `bench` in `out`, DVK-MLP first."""
+    found = {}
+    for p in sorted(out.glob(f"{bench}_*.json")):
+        r = load_json(p, f"python 05_evaluate.py --benchmark {bench} --results {out} --force")
+        if r.get("benchmark") == bench and "method" in r:
+            found[r["method"]] = r
+    return dict(sorted(found.items(), key=lambda kv: (kv[0] != "dvk-mlp", kv[0])))
+
+
+def is_ablation(method: str) -> bool:
+    return method.startswith(("cls", "dvk-mlp-M"))
+
+
+def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
+    """Paper Tables I-II (all methods side by side, highest **bold**, second *italic*), Table III
+    (ablations as differences to DVK), Fig. 4 (per-method deltas) and Fig. 5 (box plot)."""
+    runs = load_methods(out, bench)
+    if not runs:
+        return
+    methods = list(runs)
+    rows = {}                                         # key -> (role, label, folder, {method: rates|None})
+    for m, r in runs.items():
+        for key, e in r["objects"].items():
+            row = rows.setdefault(key, (e["role"], object_label(e), e["folder"], {}))
+            row[3][m] = None if "missing" in e else "incomplete" if "incomplete" in e else rate_of(e)
+    avgs = {m: role_averages(r) for m, r in runs.items()}
+
+    def cells(values: dict) -> list:
+        # ties share a mark; no mark when nothing succeeded (an all-zero row would be all bold)
+        means = sorted({round(100 * v.mean, 1) for v in values.values() if isinstance(v, Rate)} - {0.0},
+                       reverse=True) + [None, None]
+        out_ = []
+        for m in methods:
+            v = values.get(m, "n/a")
+            if not isinstance(v, Rate):
+                out_.append("missing" if v is None else v)
+                continue
+            c, mu = fmt_cell(v), round(100 * v.mean, 1)
+            out_.append(f"**{c}**" if mu == means[0] and len(values) > 1 else f"*{c}*" if mu == means[1] else c)
+        return out_
+
+    lines = [f"# {bench} benchmark: all methods", "",
+             "Success rate (%), mean ± std over seeds (lifts/rollouts pooled over seeds, 95% Wilson interval in %); per method its own rollouts/seeds (listed below). "
+             "Per row the highest mean is **bold**, the second highest *italic*.", "",
+             "| Split | Object | " + " | ".join(method_label(m) for m in methods) + " | Expert ceiling |",
+             "|---|---|" + "---|" * (len(methods) + 1)]
+    for role, label in (("train", "Train"), ("test", "Test")):
+        for key, (r_, name, folder, values) in sorted(rows.items(), key=lambda kv: kv[0].split("/")[0]):
+            if r_ == role:
+                lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |")
+    for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
+        lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role, "n/a") for m, a in avgs.items()})) + " | |")
+    lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}, "
+                     f"horizon {r['horizon']}" for m, r in runs.items()]
+    write_markdown(out / f"{bench}_comparison.md", lines)
+    write_ablation_table(out)
+    if "dvk-mlp" in avgs and len(methods) > 1:
+        write_delta_chart(out / f"{bench}_delta.png", bench, avgs)
+    write_box_plot(out / f"{bench}_box_all.png", runs, roles=("test",))
+    print("\n".join(lines))
+
+
+def write_ablation_table(out: Path) -> None:
+    """Paper Table III: each ablation's average success minus DVK-MLP's (percentage points), on
+    the benchmarks where both were evaluated."""
+    diffs = {}                                        # method -> {(bench, role): pp}
+    for bench in ("intra", "inter"):
+        avgs = {m: role_averages(r) for m, r in load_methods(out, bench).items()}
+        if "dvk-mlp" not in avgs:
+            continue
+        for m, a in avgs.items():
+            if is_ablation(m):
+                for role in ("train", "test"):
+                    if role in a and role in avgs["dvk-mlp"]:
+                        diffs.setdefault(m, {})[bench, role] = 100 * (a[role].mean - avgs["dvk-mlp"][role].mean)
+    cols = [(b, r) for b in ("intra", "inter") for r in ("train", "test") if any((b, r) in d for d in diffs.values())]
+    lines = ["# Ablations (paper Table III): average success minus DVK-MLP's, percentage points", "",
+             "| Ablation | " + " | ".join(f"{b} {r}" for b, r in cols) + " |", "|---|" + "---|" * len(cols)]
+    lines += [f"| {method_label(m)} | " + " | ".join(f"{d[c]:+.1f}" if c in d else "" for c in cols) + " |"
+              for m, d in diffs.items()]
+    write_markdown(out / "ablation.md", lines if diffs else lines[:2] + ["No ablation evaluated beside DVK-MLP yet."])
+
+
+def delta_interval(a: Rate | None, b: Rate | None) -> tuple[float, float, float]:
+    """a - b in percentage points with Newcombe's 95% interval from the two Wilson intervals."""
+    if a is None or b is None:
+        return (np.nan,) * 3
+    (la, ua), (lb, ub), pa, pb = a.interval, b.interval, a.k / a.n, b.k / b.n
+    d = pa - pb
+    return 100 * d, 100 * (d - np.hypot(pa - la, ub - pb)), 100 * (d + np.hypot(ua - pa, pb - lb))
+
+
+def write_delta_chart(path: Path, bench: str, avgs: dict) -> None:
+    """Paper Fig. 4: each method's train and out-of-distribution average relative to DVK-MLP."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    others = [m for m in avgs if m != "dvk-mlp"]
+    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * len(others), 3.2))
+    for j, (role, colour) in enumerate((("train", "tab:blue"), ("test", "tab:orange"))):
+        d = [delta_interval(avgs[m].get(role), avgs["dvk-mlp"].get(role)) for m in others]   # (diff, lo, hi) pp
+        x = np.arange(len(others)) + (j - 0.5) * 0.38
+        ax.bar(x, [v[0] for v in d], 0.38, color=colour, label="train" if role == "train" else "out-of-distribution")
+        ax.errorbar(x, [v[0] for v in d], yerr=np.abs(np.array([[v[1] for v in d], [v[2] for v in d]]) - [v[0] for v in d]),
+                    fmt="none", ecolor="k", capsize=2, lw=0.8)
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xticks(range(len(others)), [method_label(m) for m in others], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("success − DVK-MLP (pp)")
+    ax.set_title(f"{bench}: relative to DVK-MLP", fontsize=9)
+    ax.legend(fontsize=7)
+    save_figure_atomic(fig, path)
+
+
+def write_box_plot(path: Path, runs: dict, roles=("train", "test")) -> None:
+    """Paper Fig. 5: the distribution of per-object success (objects of `roles`) per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = []
+    for m, r in runs.items():
+        for role in roles:
+            v = [rate_of(e) for e in r["objects"].values() if e["role"] == role and counted(e)]
+            if v:
+                label = method_label(m) if m != "expert" else "expert"
+                cols.append((f"{label}\n{role} ({len(v)})" if len(roles) > 1 else f"{label} ({len(v)})", v))
+    fig, ax = plt.subplots(figsize=(1.5 + 1.1 * len(cols), 3.2))
+    if cols:
+        ax.boxplot([[100 * x.mean for x in v] for _, v in cols], tick_labels=[c for c, _ in cols], whis=(5, 95))
+        for i, (_, v) in enumerate(cols):          # each object: its rate and 95% Wilson interval
+            x = i + 1 + np.linspace(-0.15, 0.15, len(v))
+            p = np.array([100 * r.mean for r in v])
+            lohi = 100 * np.array([r.interval for r in v]).T
+            ax.errorbar(x, p, yerr=np.abs(lohi - p), fmt="o", ms=3, alpha=0.6, lw=0.7, capsize=1.5)
+    ax.tick_params(axis="x", labelsize=7)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(f"{next(iter(runs.values()))['benchmark']} ({next(iter(runs.values()))['preset']})", fontsize=9)
+    save_figure_atomic(fig, path)
+
+
+def write_strip(stem: Path, rollout: Rollout, n: int = 8) -> None:
+    """Paper Fig. 3: frames of one rollout with the m keypoints as filled coloured dots (PNG strip +
+    GIF); each panel is labelled with its step, the object's yaw and the rollout's outcome."""
+    from matplotlib import colormaps
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default(size=13)
+    scale, frames, m = 3, [], len(rollout.keypoints[0]) if rollout.keypoints else 0
+    colours = [tuple(int(255 * c) for c in colormaps["hsv"](k / max(m, 1))[:3]) for k in range(m)]
+    outcome = f"lifted at step {rollout.steps}" if rollout.success else f"not lifted in {rollout.steps} steps"
+    for t, (img, kp) in enumerate(zip(rollout.frames, rollout.keypoints or [None] * len(rollout.frames))):
+        im = Image.fromarray(img).resize((img.shape[1] * scale, img.shape[0] * scale), Image.NEAREST)
+        d, W, H = ImageDraw.Draw(im), im.size[0], im.size[1]
+        if kp is not None:
+            for (x, y), col in zip(kp, colours):                 # [-1, 1] -> pixels
+                u, v = (x + 1) / 2 * W, (y + 1) / 2 * H
+                d.ellipse([u - 5, v - 5, u + 5, v + 5], fill=col, outline=(0, 0, 0), width=1)
+        d.rectangle([0, 0, W, 34], fill=(0, 0, 0))
+        d.text((4, 1), f"step {t}   yaw {rollout.yaw_deg:.0f} deg", fill=(255, 255, 255), font=font)
+        d.text((4, 17), outcome, fill=(120, 255, 120) if rollout.success else (255, 150, 150), font=font)
+        frames.append(im)
+    idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).astype(int)
+    strip = Image.new("RGB", (frames[0].size[0] * len(idx), frames[0].size[1]))
+    for j, i in enumerate(idx):
+        strip.paste(frames[i], (j * frames[0].size[0], 0))
+    for suffix, save in ((".png", lambda p: strip.save(p, format="PNG")),
+                         (".gif", lambda p: frames[0].save(p, format="GIF", save_all=True, append_images=frames[1::2],
+                                                          duration=100, loop=0))):
+        write_atomic(stem.with_name(stem.name + suffix), save)

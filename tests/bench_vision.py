@@ -210,7 +210,7 @@ def bench_invariance():
 
 def bench_train(batch, repeats, baseline):
     """One Adam step of the Scratch encoder (ResNet-18 + spatial softmax, 84 px frames, 76 crops)
-    + a linear head, bf16 autocast and fp32 (the dtype common.ImageEncoder picks from the CPU):
+    + a linear head, bf16 autocast and fp32 (the two values of --matmul-dtype, common.ImageEncoder):
     this revision (fused Adam, as 04) and, with --baseline, that revision (its Adam) in the same run."""
     import common as C
     images = torch.randint(0, 256, (batch, 84, 84, 3), dtype=torch.uint8)
@@ -218,7 +218,7 @@ def bench_train(batch, repeats, baseline):
     for name, dt in (("bf16 autocast", torch.bfloat16), ("fp32", torch.float32)):
         fns, losses = {}, {}
         for rev, (mod, fused) in revs.items():
-            mod._MATMUL_DTYPE = dt                           # force the choice ImageEncoder makes
+            mod._MATMUL_DTYPE = dt                           # what --matmul-dtype sets for ImageEncoder
             torch.manual_seed(0)
             enc, head = mod.ImageEncoder("scratch").train(), torch.nn.Linear(64, 4)
             opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=1e-3, fused=fused)

@@ -1,7 +1,6 @@
 """Baselines and ablations (paper Sec. V-VI): encoder output sizes, the spatial softmax, the GMM
 head, the RNN's per-env state, a tiny training run of every method, a closed-loop evaluation of the
 image baselines, the comparison / ablation tables, and missing pretrained weights."""
-import importlib.util
 import json
 
 import numpy as np
@@ -9,16 +8,9 @@ import pytest
 import torch
 
 import common as C
-from conftest import ROOT, one_line_error, run_script as run
+from conftest import one_line_error, run_script as run
 
 METHODS = [("dvk", "mlp"), ("cls", "mlp"), ("cls_gem", "mlp"), ("scratch", "mlp"), ("scratch", "rnn")]
-
-
-def stage05():
-    spec = importlib.util.spec_from_file_location("stage05", ROOT / "05_evaluate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +149,7 @@ def test_comparison_marks_best_and_second_and_ablations_are_differences(tmp_path
     fake_results(tmp_path, "dvk-mlp", [0.6], [0.4, 0.4])
     fake_results(tmp_path, "scratch-mlp", [0.8], [0.2, 0.2])
     fake_results(tmp_path, "cls-mlp", [0.5], [0.3, 0.3])
-    stage05().write_comparison(tmp_path, "inter", {})
+    C.write_comparison(tmp_path, "inter", {})
     rows = {line.split("|")[1].strip() + line.split("|")[2].strip(): [c.strip() for c in line.strip("|").split("|")][2:5]
             for line in (tmp_path / "inter_comparison.md").read_text().splitlines() if line.startswith("|") and "/" in line}
     # columns: DVK-MLP, [CLS]-MLP, Scratch-MLP; lifts pooled over objects, 95% Wilson: 6/10 -> 31-83 %, ...
@@ -179,8 +171,8 @@ def test_method_ids_name_the_ablation():
     assert C.method_id("dvk", "mlp", 25, 12) == "dvk-mlp-M25m12" and C.method_id("scratch", "rnn", 25, 12) == "scratch-rnn"
     assert [C.method_label(m) for m in ("dvk-mlp-M400m200", "clsgem-mlp", "scratch-rnn", "vc1-mlp")] == \
         ["DVK-MLP M=400/m=200", "[CLS]+GeM-MLP", "Scratch-RNN", "VC-1-MLP"]
-    assert stage05().is_ablation("dvk-mlp-M25m12") and stage05().is_ablation("cls-mlp")
-    assert not stage05().is_ablation("dvk-mlp") and not stage05().is_ablation("scratch-mlp")
+    assert C.is_ablation("dvk-mlp-M25m12") and C.is_ablation("cls-mlp")
+    assert not C.is_ablation("dvk-mlp") and not C.is_ablation("scratch-mlp")
 
 
 def test_unknown_method_is_one_clear_line(tmp_path):

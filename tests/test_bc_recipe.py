@@ -33,9 +33,8 @@ def test_wilson_on_planted_counts():
 
 def test_newcombe_delta_interval_on_planted_counts():
     """05's delta chart: 8/10 - 5/10 = +30 pp, Newcombe's interval from the two Wilson intervals."""
-    s5 = stage(5)
-    a, b = s5.Rate(np.array([0.8]), 8, 10), s5.Rate(np.array([0.5]), 5, 10)
-    d, lo, hi = s5.delta_interval(a, b)
+    a, b = C.Rate(np.array([0.8]), 8, 10), C.Rate(np.array([0.5]), 5, 10)
+    d, lo, hi = C.delta_interval(a, b)
     assert d == pytest.approx(30.0)
     assert lo == pytest.approx(100 * (0.3 - math.hypot(0.8 - 0.4902, 0.7634 - 0.5)), abs=0.05)
     assert hi == pytest.approx(100 * (0.3 + math.hypot(0.9433 - 0.8, 0.5 - 0.2366)), abs=0.05)
