@@ -202,8 +202,8 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
         meta = next(iter(policies.values()))[1] if policies else {}
         header.update(matmul_dtype=meta.get("matmul_dtype", C.MATMUL_DTYPE_DEFAULT),
                       **({"vit_dtype": meta.get("vit_dtype", "bf16")} if meta.get("encoder") in C.VIT_STATES else {}))
+    done = {} if args.force else C.finished_rollouts(json_path, config)      # a broken JSON fails here, first
     strips = C.ensure_writable_dir(out / stem)
-    done = {} if args.force else C.finished_rollouts(json_path, config)
     part = C.ShardPart(json_path, args.shard, header, fresh=args.force) if plan else None
     present = [key for key, info, _ in plan if "missing" not in info]
     mine = [u for _, u in C.shard_of(C.rollout_units(present, cfg["seeds"], cfg["rollouts"]), args.shard)]

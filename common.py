@@ -3481,7 +3481,7 @@ def load_episodes(parts: Path, ident: dict) -> tuple[list[dict], dict | None]:
     files = sorted(Path(parts).glob("ep*.npz")) if parts is not None and Path(parts).is_dir() else []
     episodes, state = [], None
     for e, f in enumerate(files):
-        d = load_npz(f, f"rm -r {parts}")
+        d = load_npz(f, f"python 01_collect_demos.py --out {Path(parts).parent}")
         state = json.loads(str(d.pop("state")))
         if f.name != f"ep{e:05d}.npz" or state.get("ident") != ident:
             print(f"{parts}: made with other settings or incomplete ({f.name}); collecting this object afresh")
@@ -3538,6 +3538,12 @@ def resume_training(run_dir: Path, config: dict, model, opt, gen: torch.Generato
 
 # --- 05: rollouts per shard, merged into the results ---------------------------------------------
 
+def rerun_05(path: Path) -> str:
+    """The hint for a broken results file or part: the command that makes it again."""
+    folder = Path(path).parent
+    return f"python 05_evaluate.py --results {folder.parent if folder.suffix == '.parts' else folder}"
+
+
 def parts_dir(json_path: Path) -> Path:
     """results/<stem>.parts/: one shard<i>of<n>.json per shard, every finished rollout in it."""
     return Path(json_path).with_suffix(".parts")
@@ -3561,7 +3567,7 @@ def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> 
     sources = ([json_path] if with_json and Path(json_path).exists() else []) + sorted(
         parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime)
     for p in sources:
-        d = load_json(p, f"rm {p}")
+        d = load_json(p, rerun_05(p))
         if {k: d.get(k) for k in config} != config:
             continue
         for key, e in d.get("objects", {}).items():
@@ -3578,7 +3584,7 @@ class ShardPart:
 
     def __init__(self, json_path: Path, shard: tuple[int, int], header: dict, fresh: bool):
         self.path = ensure_writable_dir(parts_dir(json_path)) / f"shard{shard[0]}of{shard[1]}.json"
-        old = load_json(self.path, f"rm {self.path}") if self.path.exists() and not fresh else {}
+        old = load_json(self.path, rerun_05(self.path)) if self.path.exists() and not fresh else {}
         same = all(old.get(k) == header[k] for k in ("rollouts", "horizon"))
         self.data = dict(header, objects=old.get("objects", {}) if same else {})
 
@@ -3603,13 +3609,13 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
     config = {k: header[k] for k in ("rollouts", "horizon")}
     with open(ensure_writable_dir(parts_dir(json_path)) / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        old = load_json(json_path, f"rm {json_path}") if Path(json_path).exists() else {}
+        old = load_json(json_path, rerun_05(json_path)) if Path(json_path).exists() else {}
         same = {k: old.get(k) for k in (*config, "seeds")} == {**config, "seeds": header["seeds"]}
         objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete")}
                    for k, e in (old.get("objects", {}) if same else {}).items()}
         timing, extra = {}, {}
         for p in sorted(parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime):
-            d = load_json(p, f"rm {p}")
+            d = load_json(p, rerun_05(p))
             if {k: d.get(k) for k in config} == config:
                 extra.update({k: v for k, v in d.items() if k != "objects"})      # e.g. the dtypes
                 for key, e in d["objects"].items():

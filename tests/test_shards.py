@@ -1,0 +1,114 @@
+"""Shards and resume (common.py "Shards and resume"): --shard i/n splits a stage's work into
+disjoint parts whose merged results equal an unsharded run, interrupted runs (--stop-after, as a
+time limit would) continue to the same files, same-seed demos are byte-identical, and the matmul
+dtype is an option recorded in the outputs. Uses the tiny chain (conftest.py: `chain`)."""
+import json
+import shutil
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+import common as C
+from conftest import run_script as run
+
+TINY_FOLDERS = [C.folder_name(n) for n in C.PRESETS["tiny"]["objects"]]     # Mug D, Screwdriver
+
+
+def test_shards_are_disjoint_and_cover_the_work():
+    assert C.parse_shard("2/4") == (2, 4) and C.parse_shard(" 1 / 1 ") == (1, 1)
+    for bad in ("0/4", "5/4", "2", "a/b", "-1/2"):
+        with pytest.raises(Exception, match="--shard takes I/N"):
+            C.parse_shard(bad)
+    units = C.rollout_units(["a", "b", "c"], [0, 1], 5)                       # 3 objects x 2 seeds x 5 yaws
+    parts = [C.shard_of(units, (i, 4)) for i in range(1, 5)]
+    assert [len(p) for p in parts] == [8, 8, 7, 7]
+    assert sorted(k for p in parts for k, _ in p) == list(range(30))         # disjoint, every unit once
+    assert parts[1][0] == (1, ("a", 0, 1)) and parts[1][1] == (5, ("a", 1, 0))
+    assert [C.yaw_index(y, 7) for y in C.even_yaws(7)] == list(range(7))
+
+
+def test_same_seed_demos_are_byte_identical_sharded_and_resumed(tiny_demos, tmp_path):
+    """01 again with the same seed, in two pieces: shard 2/2 (the screwdriver alone) stopped after
+    one episode, then the whole preset, which finishes the screwdriver from its saved episode. Both
+    files equal the uninterrupted session run byte for byte (np.savez would stamp the time)."""
+    want, _ = tiny_demos
+    out = tmp_path / "demos"
+    r = run("01_collect_demos.py", "--preset", "tiny", "--out", out, "--shard", "2/2", "--stop-after", 1)
+    parts = C.episodes_dir(out, TINY_FOLDERS[1])
+    assert "stopped by --stop-after" in r.stdout and not list(out.glob("*.npz"))
+    assert [p.name for p in parts.iterdir()] == ["ep00000.npz"]
+    r = run("01_collect_demos.py", "--preset", "tiny", "--out", out)
+    assert not parts.exists()
+    for folder in TINY_FOLDERS:
+        a, b = C.load_demo(want / f"{folder}.npz", "01"), C.load_demo(out / f"{folder}.npz", "01")
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), folder
+        assert (want / f"{folder}.npz").read_bytes() == (out / f"{folder}.npz").read_bytes(), folder
+        with zipfile.ZipFile(out / f"{folder}.npz") as z:
+            assert {i.date_time for i in z.infolist()} == {C.NPZ_DATE}
+    assert len(a["episode_starts"]) == 3 and len(a["images"]) > 100          # 2 episodes of the screwdriver
+
+
+def test_interrupted_training_resumes_to_the_same_weights(chain, tmp_path):
+    """04 stopped after 7 of its 20 epochs, then run again: it resumes from resume.pt (weights,
+    Adam, RNGs) and ends with the uninterrupted session run's weights and losses, exactly."""
+    args = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
+            "--references", chain["features"] / "references.npz", "--runs", tmp_path]
+    r = run("04_train_bc.py", *args, "--stop-after", 7)
+    run_dir = tmp_path / "inter_dvk-mlp_s0"
+    assert "stopped after epoch 7 of 20" in r.stdout and (run_dir / C.RESUME_FILE).exists()
+    assert len((run_dir / "train_log.jsonl").read_text().splitlines()) == 7 and not (run_dir / "policy.pt").exists()
+    r = run("04_train_bc.py", *args)
+    assert "resuming after epoch 7" in r.stdout
+    want, got = (torch.load(d / "policy.pt", weights_only=False) for d in (chain["runs"] / "inter_dvk-mlp_s0", run_dir))
+    assert want["state_dict"].keys() == got["state_dict"].keys()
+    assert all(torch.equal(want["state_dict"][k], got["state_dict"][k]) for k in want["state_dict"])
+    losses = [[json.loads(l)["loss"] for l in (d / "train_log.jsonl").read_text().splitlines()]
+              for d in (chain["runs"] / "inter_dvk-mlp_s0", run_dir)]
+    assert losses[0] == losses[1] and len(losses[0]) == 20 and losses[0][0] > losses[0][-1]
+    assert got["epoch"] == 20 and got["matmul_dtype"] == "bf16" == want["matmul_dtype"]   # the dtype is recorded
+
+
+def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
+    """The tiny benchmark's evaluation in two shards (each object's yaws 0 and 180 fall in
+    different shards), the first interrupted after one rollout: while a part is missing the table
+    lists the objects as incomplete; merged, every rollout and the table equal the session's
+    unsharded run, and the rerun skips the finished rollout."""
+    res = tmp_path / "results"
+    res.mkdir()
+    shutil.copy(chain["results"] / "expert_ceiling.json", res)
+    args = ["--preset", "tiny", "--runs", chain["runs"], "--results", res]
+    r = run("05_evaluate.py", *args, "--shard", "1/2", "--envs", 1, "--stop-after", 1)
+    table = (res / "inter_dvk-mlp.md").read_text()
+    assert "stopped by --stop-after" in r.stdout
+    assert "Incomplete (rollouts still to run, not in the averages): Mug D (1 of 2 rollouts), " \
+           "Screwdriver (0 of 2 rollouts), Mug A (0 of 2 rollouts)." in table
+    r = run("05_evaluate.py", *args, "--shard", "1/2")
+    assert r.stdout.count("already evaluated, skipping") == 1                  # Mug D's yaw 0, run before
+    run("05_evaluate.py", *args, "--shard", "2/2")
+    parts = sorted(p.name for p in C.parts_dir(res / "inter_dvk-mlp.json").glob("*.json"))
+    assert parts == ["shard1of2.json", "shard2of2.json"]
+    want = json.loads((chain["results"] / "inter_dvk-mlp.json").read_text())
+    got = json.loads((res / "inter_dvk-mlp.json").read_text())
+    assert got["objects"].keys() == want["objects"].keys() and sum("seeds" in e for e in got["objects"].values()) == 3
+    for key, e in want["objects"].items():
+        assert got["objects"][key].get("seeds") == e.get("seeds"), key
+        assert "incomplete" not in got["objects"][key] and got["objects"][key].get("missing") == e.get("missing")
+    assert (res / "inter_dvk-mlp.md").read_text() == (chain["results"] / "inter_dvk-mlp.md").read_text()
+    assert got["matmul_dtype"] == "bf16" and got["vit_dtype"] == "bf16"
+
+
+def test_expert_shards_equal_the_unsharded_rollouts(tmp_path):
+    """The scripted expert through the harness on Mug D, 3 yaws, unsharded and in shards 1/2 + 2/2
+    merged: the same success and the same step of the lift at every yaw (the steps differ between
+    yaws, so a mixed-up merge would show)."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    args = ["--expert", "--objects", "Mug D", "--rollouts", 3, "--horizon", 200]
+    run("05_evaluate.py", *args, "--results", a)
+    run("05_evaluate.py", *args, "--results", b, "--shard", "1/2")
+    run("05_evaluate.py", *args, "--results", b, "--shard", "2/2")
+    key = "expert/" + C.folder_name("Mug D")
+    want, got = (json.loads((d / "expert.json").read_text())["objects"][key]["seeds"]["0"] for d in (a, b))
+    assert [r["yaw_deg"] for r in got] == [0.0, 120.0, 240.0] and got == want
+    assert sum(r["success"] for r in want) >= 2 and len({r["steps"] for r in want}) > 1, want
