@@ -16,6 +16,7 @@ the proprioception, the action and the object's pose.
     python 01_collect_demos.py --teleop keyboard --objects "Mug D" --demos 5   # a person's demos (README)
     python 01_collect_demos.py --preset tiny --export-hdf5     # + demos/<folder>.hdf5, robomimic's layout
     python 01_collect_demos.py --ceiling --objects all         # every object under DVK_ASSETS (resumable)
+    python 01_collect_demos.py --preset paper --shard 2/6      # the 2nd of the 6 objects (a rerun resumes per episode)
 
 Writes demos/<folder>.npz:
     images        uint8   T x H x W x 3   camera frames, upright
@@ -28,7 +29,9 @@ Writes demos/<folder>.npz:
     turn_deg      float   E               the turn the closed gripper gave the object first (0: none)
     seed, image_size, camera, object, control_hz
     source        str     E               "scripted" or "teleop" per episode (absent: all scripted)
-and demos/<folder>_contact.png, a contact sheet of demo frames. --ceiling writes
+and demos/<folder>_contact.png, a contact sheet of demo frames. Until an object is finished, its
+episodes so far are in demos/<folder>.episodes/ (an interrupted run continues from them and writes
+the same bytes as an uninterrupted one: same seed and preset, same file). --ceiling writes
 results/expert_ceiling.json instead: the benchmark's ceiling, printed beside every result.
 """
 from __future__ import annotations

@@ -9,6 +9,7 @@ vote of stage 03 thresholds with tau (Amir et al.; paper Sec. IV). Nothing is tr
     python 02_extract_features.py --preset cpu                      # Mug D, Pan, Screwdriver at 224 px
     python 02_extract_features.py --objects "Mug D" --dtype fp32 --force
     python 02_extract_features.py --backbone dino_vits8 --weights dino_deitsmall8_pretrain.pth
+    python 02_extract_features.py --preset paper --shard 1/3 --threads 1   # objects 1 and 4 of 6 (finished ones skipped)
 
 Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). Writes features/<folder>.npz:
     keys          float16 T x N x N x 384   last-block 'key' facet, heads concatenated

@@ -41,11 +41,13 @@ Presets (an epoch = `steps` gradient steps, robomimic's convention):
     python 04_train_bc.py --preset paper --benchmark intra --fold 0      # features/references_intra0.npz (03 --fold 0)
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
     python 04_train_bc.py --preset cpu --encoder state --grip ce --chunk 10  # state-mlp (needs no 02/03)
+    python 04_train_bc.py --preset cpu --seeds 0 1 2 --shard 2/3           # seed 1 of 3 (a rerun resumes per epoch)
 
 Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
 size, camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
 per epoch: loss; and success where rolled out), runs/<name>/checks.json + checks.png (the
-rollout checks: lifts k/n per object, 95% Wilson interval, vs epoch). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
+rollout checks: lifts k/n per object, 95% Wilson interval, vs epoch) and runs/<name>/resume.pt
+(the state after the last epoch; a rerun continues from it). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
 with <method> = <encoder>-<head> (dvk-mlp, scratch-rnn, clsgem-mlp, dvk-mlp-M25m12, ...).
 """
 from __future__ import annotations
@@ -220,22 +222,12 @@ def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
 def main():
     """One run per fold x seed x method (the defaults: one), this shard's share of them."""
     args = parse_args()
-    runs = [dict(fold=f, seed=s, encoder=e, head=h, references=r)
-            for f in (args.folds or [args.fold]) for s in (args.seeds or [args.seed])
-            for e, h, r in ([(args.encoder, args.head, args.references)] if not args.methods else
-                            [method_args(mid, args.references) for mid in args.methods])]
     budget = C.WorkBudget(args.stop_after)
-    for _, run in C.shard_of(runs, args.shard):
+    for _, run in C.shard_of(C.training_runs(args), args.shard):
         train(argparse.Namespace(**{**vars(args), **run}), budget)
         if budget.spent:
             print(C.STOPPED)
             return
-
-
-def method_args(mid: str, references: Path | None) -> tuple:
-    """(encoder, head, references) of a method id; an M/m ablation trains on its own references."""
-    enc, head, M, m = C.parse_method(mid)
-    return enc, head, references or (Path(f"features/references_M{M}m{m}.npz") if M else None)
 
 
 def train(args, budget):

@@ -3493,6 +3493,18 @@ def load_episodes(parts: Path, ident: dict) -> tuple[list[dict], dict | None]:
 
 # --- 04: the training state after every epoch ---------------------------------------------------
 
+def training_runs(args) -> list[dict]:
+    """04's runs, fold x seed x method (--folds, --seeds, --methods; by default the one run of
+    --fold, --seed, --encoder/--head): the arguments each run overrides. An M/m ablation trains
+    on its own references (features/references_M<M>m<m>.npz unless --references)."""
+    methods = [(args.encoder, args.head, args.references)]
+    if args.methods:
+        methods = [(enc, head, args.references or (Path(f"features/references_M{M}m{m}.npz") if M else None))
+                   for enc, head, M, m in map(parse_method, args.methods)]
+    return [dict(fold=f, seed=s, encoder=e, head=h, references=r) for f in (args.folds or [args.fold])
+            for s in (args.seeds or [args.seed]) for e, h, r in methods]
+
+
 RESUME_FILE = "resume.pt"
 
 
