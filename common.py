@@ -3612,8 +3612,8 @@ class ShardPart:
 
 def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
     """results/<stem>.json from whatever exists: the JSON itself, then every shard's part (later
-    parts win). header: benchmark, method, preset, rollouts, horizon, seeds, ...; plan: {key:
-    entry info} of the objects this run knows (an object without assets has 'missing'). An object
+    parts win; every seed found is kept). header: benchmark, method, preset, rollouts, horizon,
+    seeds, ...; plan: {key: entry info} of the objects this run knows (no assets: 'missing'). An object
     with rollouts still to do gets 'incomplete': 'k of n rollouts' (the table lists it and leaves
     it out of the averages). Serialised by a lock file, so shards that finish together merge in turn."""
     import fcntl
@@ -3622,7 +3622,7 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
     with open(ensure_writable_dir(parts_dir(json_path)) / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         old = load_json(json_path, rerun_05(json_path)) if Path(json_path).exists() else {}
-        same = {k: old.get(k) for k in (*config, "seeds")} == {**config, "seeds": header["seeds"]}
+        same = {k: old.get(k) for k in config} == config       # other seeds: theirs are kept, the table shows header's
         objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete")}
                    for k, e in (old.get("objects", {}) if same else {}).items()}
         timing, extra = {}, {}
@@ -3639,12 +3639,14 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
             if "missing" not in info:
                 objects[key].pop("missing", None)
         done = finished_rollouts(json_path, config, with_json=same)
-        n_all = header["rollouts"] * len(header["seeds"])
+        seeds = sorted(set(header["seeds"]) | {s for _, s, _ in done})   # no seed's rollouts are dropped
+        header = {**header, "seeds": seeds}
+        n_all = header["rollouts"] * len(seeds)
         for key, e in objects.items():
             if "missing" in e:
                 continue
             e["seeds"] = {str(s): [done[key, s, j] for j in range(header["rollouts"]) if (key, s, j) in done]
-                          for s in header["seeds"]}
+                          for s in seeds}
             k = sum(len(v) for v in e["seeds"].values())
             if k < n_all:
                 e["incomplete"] = f"{k} of {n_all} rollouts"

@@ -68,6 +68,7 @@ def test_interrupted_training_resumes_to_the_same_weights(chain, tmp_path):
               for d in (chain["runs"] / "inter_dvk-mlp_s0", run_dir)]
     assert losses[0] == losses[1] and len(losses[0]) == 20 and losses[0][0] > losses[0][-1]
     assert got["epoch"] == 20 and got["matmul_dtype"] == "bf16" == want["matmul_dtype"]   # the dtype is recorded
+    assert str(np.load(chain["features"] / "references.npz")["matmul_dtype"]) == "bf16"     # 03's K-Means too
 
 
 def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
