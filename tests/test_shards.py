@@ -98,6 +98,11 @@ def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
         assert "incomplete" not in got["objects"][key] and got["objects"][key].get("missing") == e.get("missing")
     assert (res / "inter_dvk-mlp.md").read_text() == (chain["results"] / "inter_dvk-mlp.md").read_text()
     assert got["matmul_dtype"] == "bf16" and got["vit_dtype"] == "bf16"
+    (res / "inter_dvk-mlp.json").unlink()                 # --merge alone rebuilds the results from the parts
+    (res / "inter_dvk-mlp.md").unlink()
+    run("05_evaluate.py", *args, "--merge")
+    assert json.loads((res / "inter_dvk-mlp.json").read_text())["objects"] == got["objects"]
+    assert (res / "inter_dvk-mlp.md").read_text() == (chain["results"] / "inter_dvk-mlp.md").read_text()
 
 
 def test_expert_shards_equal_the_unsharded_rollouts(tmp_path):
