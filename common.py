@@ -19,6 +19,7 @@ Read top to bottom; every function is used by at least one stage script or test.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import difflib
 import hashlib
@@ -3409,8 +3410,6 @@ def _collect_steps(envs, chunk, obs, pending, asyn) -> list:
 
 def parse_shard(text: str) -> tuple[int, int]:
     """'2/4' -> (2, 4): the second of four parts, 1-based like SLURM_ARRAY_TASK_ID=1..4 or GNU parallel's {#}."""
-    import argparse
-
     m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
     if not m or not 1 <= int(m[1]) <= int(m[2]):
         raise argparse.ArgumentTypeError(f"--shard takes I/N with 1 <= I <= N (e.g. 2/4), got {text!r}")
