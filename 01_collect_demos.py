@@ -217,14 +217,15 @@ def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int, for
                      grasp_rule=C.GRASP_RULE, seconds=round(time.time() - t0, 1))
         if reason is not None:
             entry["reason"] = reason
-        table = json.loads(path.read_text()) if path.exists() else {}   # another sweep may have added objects
-        table[folder] = entry
+        with C.file_lock(path.with_name(f".{path.name}.lock")):          # another sweep (shard) may add objects
+            table = json.loads(path.read_text()) if path.exists() else {}
+            table[folder] = entry
+            C.save_json_atomic(path, table)      # after each object: an interrupted sweep keeps the rest
         mix = {k: kinds.count(k) for k in C.GRASP_KINDS if k in kinds}
         print(f"{C.display_name(folder):>12}: expert lifts it at {np.mean(success):.0%} of {n_yaws} yaws "
               f"({time.time() - t0:.0f} s; pinches {mix}, turned first at {[y for y, t in zip(yaws, turns) if t]}); "
               f"fails at {entry['failed_yaws_deg']}"
               + (f"; {reason}" if reason else ""), flush=True)
-        C.save_json_atomic(path, table)          # after each object: an interrupted sweep keeps the rest
     print(f"wrote {path}")
 
 

@@ -3453,6 +3453,17 @@ class WorkBudget:
 STOPPED = "stopped by --stop-after; run the same command again (without it) to continue"
 
 
+@contextlib.contextmanager
+def file_lock(path: Path):
+    """Hold an exclusive lock on `path` (created) while the block runs: a read-modify-write of a
+    file that shards on one machine share (05's results, 01's expert_ceiling.json)."""
+    import fcntl
+
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
 # --- 01: finished episodes of an interrupted collection ----------------------------------------
 
 EPISODE_FIELDS = ("yaw", "xy", "grasp_point", "grasp_level", "grasp_kind", "turn_deg")   # one value per episode
@@ -3615,11 +3626,8 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
     seeds, ...; plan: {key: entry info} of the objects this run knows (no assets: 'missing'). An object
     with rollouts still to do gets 'incomplete': 'k of n rollouts' (the table lists it and leaves
     it out of the averages). Serialised by a lock file, so shards that finish together merge in turn."""
-    import fcntl
-
     config = {k: header[k] for k in ("rollouts", "horizon")}
-    with open(ensure_writable_dir(parts_dir(json_path)) / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with file_lock(ensure_writable_dir(parts_dir(json_path)) / ".lock"):
         old = load_json(json_path, rerun_05(json_path)) if Path(json_path).exists() else {}
         same = {k: old.get(k) for k in config} == config       # other seeds: theirs are kept, the table shows header's
         objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete")}
