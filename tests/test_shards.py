@@ -29,11 +29,12 @@ def test_shards_are_disjoint_and_cover_the_work():
     assert [C.yaw_index(y, 7) for y in C.even_yaws(7)] == list(range(7))
 
 
-def test_same_seed_demos_are_byte_identical_sharded_and_resumed(tiny_demos, tmp_path):
+def test_same_seed_demos_are_byte_identical_sharded_and_resumed(chain, tmp_path):
     """01 again with the same seed, in two pieces: shard 2/2 (the screwdriver alone) stopped after
     one episode, then the whole preset, which finishes the screwdriver from its saved episode. Both
-    files equal the uninterrupted session run byte for byte (np.savez would stamp the time)."""
-    want, _ = tiny_demos
+    files equal the uninterrupted session run byte for byte (np.savez would stamp the time), and so
+    do the features 02 extracts from them."""
+    want = chain["demos"]
     out = tmp_path / "demos"
     r = run("01_collect_demos.py", "--preset", "tiny", "--out", out, "--shard", "2/2", "--stop-after", 1)
     parts = C.episodes_dir(out, TINY_FOLDERS[1])
@@ -48,6 +49,11 @@ def test_same_seed_demos_are_byte_identical_sharded_and_resumed(tiny_demos, tmp_
         with zipfile.ZipFile(out / f"{folder}.npz") as z:
             assert {i.date_time for i in z.infolist()} == {C.NPZ_DATE}
     assert len(a["episode_starts"]) == 3 and len(a["images"]) > 100          # 2 episodes of the screwdriver
+    # and what follows from them: the screwdriver's features, extracted as shard 2/2, equal the session's
+    feats = tmp_path / "features"
+    run("02_extract_features.py", "--preset", "tiny", "--demos", out, "--out", feats, "--shard", "2/2")
+    assert [p.name for p in feats.glob("*.npz")] == [f"{TINY_FOLDERS[1]}.npz"]
+    assert (feats / f"{TINY_FOLDERS[1]}.npz").read_bytes() == (chain["features"] / f"{TINY_FOLDERS[1]}.npz").read_bytes()
 
 
 def test_interrupted_training_resumes_to_the_same_weights(chain, tmp_path):
