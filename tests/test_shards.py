@@ -124,3 +124,14 @@ def test_expert_shards_equal_the_unsharded_rollouts(tmp_path):
     want, got = (json.loads((d / "expert.json").read_text())["objects"][key]["seeds"]["0"] for d in (a, b))
     assert [r["yaw_deg"] for r in got] == [0.0, 120.0, 240.0] and got == want
     assert sum(r["success"] for r in want) >= 2 and len({r["steps"] for r in want}) > 1, want
+
+
+def test_04_shards_split_folds_seeds_and_methods(chain, tmp_path):
+    """04 with 3 seeds x 2 methods = 6 runs in the order seed-major; shard 2/4 trains positions 1
+    and 5: [CLS]-MLP seeds 0 and 2 (1 epoch each, no rollout check)."""
+    run("04_train_bc.py", "--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
+        "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--seeds", 0, 1, 2,
+        "--methods", "dvk-mlp", "cls-mlp", "--shard", "2/4", "--epochs", 1, "--eval-rollouts", 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inter_cls-mlp_s0", "inter_cls-mlp_s2"]
+    metas = [torch.load(tmp_path / n / "policy.pt", weights_only=False) for n in ("inter_cls-mlp_s0", "inter_cls-mlp_s2")]
+    assert [(m["method"], m["seed"], m["epoch"]) for m in metas] == [("cls-mlp", 0, 1), ("cls-mlp", 2, 1)]
