@@ -9,6 +9,7 @@ vote of stage 03 thresholds with tau (Amir et al.; paper Sec. IV). Nothing is tr
     python 02_extract_features.py --preset cpu                      # Mug D, Pan, Screwdriver at 224 px
     python 02_extract_features.py --objects "Mug D" --dtype fp32 --force
     python 02_extract_features.py --backbone dino_vits8 --weights dino_deitsmall8_pretrain.pth
+    python 02_extract_features.py --preset paper --shard 1/3 --threads 1   # objects 1 and 4 of 6 (finished ones skipped)
 
 Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). Writes features/<folder>.npz:
     keys          float16 T x N x N x 384   last-block 'key' facet, heads concatenated
@@ -50,6 +51,7 @@ def parse_args():
     p.add_argument("--threads", type=int, help="CPU threads for torch; default: torch's (all cores). Use fewer "
                    "when other jobs share the cores: a busy core stalls every parallel op")
     p.add_argument("--force", action="store_true", help="recompute objects whose features already exist")
+    C.add_shard_args(p, "objects")
     return p.parse_args()
 
 
@@ -97,6 +99,7 @@ def main():
     names = [C.canonical_name(n) for n in C.demo_objects(args.demos, args.objects)   # an .hdf5: its object
              or C.PRESETS[args.preset]["objects"]]
     folders = [C.known_folder(n) for n in names]
+    names, folders = [n for _, n in C.shard_of(names, args.shard)], [f for _, f in C.shard_of(folders, args.shard)]
     image_size = args.image_size or C.PRESETS[args.preset]["vit_image_size"]
     dtype = DTYPES[args.dtype]
     if args.threads:

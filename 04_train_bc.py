@@ -41,11 +41,13 @@ Presets (an epoch = `steps` gradient steps, robomimic's convention):
     python 04_train_bc.py --preset paper --benchmark intra --fold 0      # features/references_intra0.npz (03 --fold 0)
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
     python 04_train_bc.py --preset cpu --encoder state --grip ce --chunk 10  # state-mlp (needs no 02/03)
+    python 04_train_bc.py --preset cpu --seeds 0 1 2 --shard 2/3           # seed 1 of 3 (a rerun resumes per epoch)
 
 Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
 size, camera image size, config; see common.save_policy) and runs/<name>/train_log.jsonl (one line
 per epoch: loss; and success where rolled out), runs/<name>/checks.json + checks.png (the
-rollout checks: lifts k/n per object, 95% Wilson interval, vs epoch). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
+rollout checks: lifts k/n per object, 95% Wilson interval, vs epoch) and runs/<name>/resume.pt
+(the state after the last epoch; a rerun continues from it). <name> defaults to <benchmark>[<fold>]_<method>_s<seed>
 with <method> = <encoder>-<head> (dvk-mlp, scratch-rnn, clsgem-mlp, dvk-mlp-M25m12, ...).
 """
 from __future__ import annotations
@@ -112,6 +114,14 @@ def parse_args():
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads; 1 is fastest when other jobs share "
                    "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, minibatches, crops and rollouts")
+    # many runs in one invocation, in shards, resumed per epoch (common.py "Shards and resume")
+    p.add_argument("--seeds", type=int, nargs="+", help="train one run per seed (overrides --seed)")
+    p.add_argument("--folds", type=int, nargs="+", help="intra: one run per fold (overrides --fold)")
+    p.add_argument("--methods", nargs="+", help="one run per method id (dvk-mlp, scratch-rnn, ...; overrides "
+                   "--encoder/--head; an M/m ablation reads features/references_M<M>m<m>.npz unless --references)")
+    C.add_shard_args(p, "runs (folds x seeds x methods)", "epochs")
+    p.add_argument("--force", action="store_true", help="train from epoch 1 even if runs/<name>/resume.pt holds this run")
+    C.add_matmul_dtype_arg(p)
     return p.parse_args()
 
 
@@ -220,8 +230,19 @@ def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
 
 
 def main():
-    # 1. settings and seeding
+    """One run per fold x seed x method (the defaults: one), this shard's share of them."""
     args = parse_args()
+    budget = C.WorkBudget(args.stop_after)
+    for _, run in C.shard_of(C.training_runs(args), args.shard):
+        train(argparse.Namespace(**{**vars(args), **run}), budget)
+        if budget.spent:
+            print(C.STOPPED)
+            return
+
+
+def train(args, budget):
+    # 1. settings and seeding
+    C.set_matmul_dtype(args.matmul_dtype)
     image = args.encoder in C.IMAGE_ENCODERS
     cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
            **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
@@ -270,7 +291,7 @@ def main():
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
-                vit_dtype=getattr(args, "vit_dtype", "bf16"), camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
+                vit_dtype=getattr(args, "vit_dtype", "bf16"), matmul_dtype=args.matmul_dtype, camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 
@@ -283,8 +304,11 @@ def main():
 
     # 5. training loop: eq. 3 (MSE) or the GMM's NLL; every eval_every epochs a rollout check, keep the best
     gen = torch.Generator().manual_seed(args.seed)
-    log, best, t0 = [], None, time.time()
-    bar = C.progress(range(1, cfg["epochs"] + 1), desc="epochs")
+    resume_key = dict(spec=spec, frames=len(X), **{k: v for k, v in meta.items() if k not in ("references", "config")},
+                      config={k: v for k, v in meta["config"].items() if k != "epochs"})
+    log, best = C.resume_training(run_dir, resume_key, model, opt, gen, fresh=args.force)   # after its last epoch
+    t0 = time.time() - (log[-1]["seconds"] if log else 0.0)
+    bar = C.progress(range(len(log) + 1, cfg["epochs"] + 1), desc="epochs")
     for epoch in bar:
         losses = []
         for _ in range(cfg["steps"]):
@@ -310,12 +334,18 @@ def main():
         write_log(run_dir / "train_log.jsonl", log)
         if check:
             C.write_check_curve(run_dir, log, best["epoch"])
+        C.save_training_state(run_dir, resume_key, model, opt, gen, log, best)     # resume.pt: epoch by epoch
         bar.set_postfix(loss=f"{entry['loss']:.4f}", **({"success": entry["success"]} if check else {}))
+        if budget.spend() and epoch < cfg["epochs"]:
+            break
 
     # 6. summary
     for envs in envs_by_object.values():
         for e in envs:
             e.close()
+    if len(log) < cfg["epochs"]:
+        print(f"{name}: stopped after epoch {len(log)} of {cfg['epochs']}; its state is in {run_dir / C.RESUME_FILE}")
+        return
     print(f"loss {log[0]['loss']:.4f} (epoch 1) -> {log[-1]['loss']:.4f} (epoch {len(log)}) in "
           f"{time.time() - t0:.0f} s; kept epoch {best['epoch']} "
           f"({'success %.1f %%' % (100 * best['success']) if 'success' in best else 'not rolled out'})"
