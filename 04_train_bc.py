@@ -17,8 +17,10 @@ with Adam. One training loop serves every method = --encoder x --head (common.BC
               state (state-mlp: the simulator's object yaw as sin/cos, its xy and a one-hot of the
               training object, from the demos' object_pose: no vision, the upper bound of BC here)
     heads     mlp (eq. 3) or rnn (robomimic BC-RNN: LSTM 2 layers -> 5-mode GMM, NLL on windows of 10)
-    recipe    --grip ce (the grip as a 3-way open/hold/close decision) and --chunk K (K actions per
-              call, temporally ensembled in the loop); --grip mse --chunk 1 is the paper's MLP
+    recipe    --grip ce (the grip as a 3-way open/hold/close decision), --chunk K (K actions per
+              call, temporally ensembled in the loop) and --history K (the gripper joints' change
+              over the last K - 1 steps: whether the fingers still close); the defaults
+              (--grip mse --chunk 1 --history 1) are the paper's MLP
 As in the paper (after robomimic) the policy is rolled out in the training environments every
 `eval_every` epochs and the checkpoint with the best success is kept (ties: the later one); the
 checks use fixed yaws half a step off 05's, and their curve is saved (checks.json, checks.png).
