@@ -270,7 +270,10 @@ def test_ctrl_c_leaves_nothing_half_written(tmp_path):
     with open(log, "w") as err:
         p = subprocess.Popen([sys.executable, str(ROOT / "01_collect_demos.py"), "--preset", "tiny", "--out", str(out)],
                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, text=True,
-                             env={**os.environ, "DVK_PROGRESS": "1"})
+                             env={**os.environ, "DVK_PROGRESS": "1"},
+                             # a shell's background job ignores SIGINT and its children inherit that (Python
+                             # then installs no KeyboardInterrupt): restore the terminal's default for the stage
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         t0 = time.time()
         while "demos:" not in log.read_text() and p.poll() is None and time.time() - t0 < 120:
             time.sleep(0.2)                          # wait for the first object's bar: collection has begun
