@@ -1041,6 +1041,18 @@ def osc_position_config() -> dict:
                                                 "Panda", ["right"])
 
 
+def make_render_current(env) -> None:
+    """Make this env's offscreen GL context the current one before it renders. robosuite makes a
+    context current only when it creates it, so in a process with envs of several objects (04's
+    rollout checks, the census) every env but the last-made rendered through the last one's
+    context: Mug D's camera showed the floor and the robot's base from another viewpoint (mean
+    pixel difference 117 of 255), and 04's in-training checks of DVK-MLP lifted 0 of 10 on Mug D
+    where 05 lifted 6 of the same 10 yaws."""
+    rc = getattr(getattr(env, "sim", None), "_render_context_offscreen", None)
+    if rc is not None:
+        rc.gl_ctx.make_current()
+
+
 def _grasp_lift_env_class():
     from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
     from robosuite.models.arenas import TableArena
@@ -1133,6 +1145,10 @@ def _grasp_lift_env_class():
             self.sim.forward()
             self.rest_z = z
             self._noise_rng = np.random.default_rng(self.noise_seed)
+
+        def _get_observations(self, force_update=False):
+            make_render_current(self)          # the camera observable renders here (reset and step)
+            return super()._get_observations(force_update)
 
         def step(self, action):
             if self.action_noise > 0 and action[3] <= 0:
@@ -3079,6 +3095,7 @@ def segment(env, size: int, classes: np.ndarray | None = None) -> np.ndarray:
     """size x size SEG_CLASSES indices of the policy camera's view, upright like image_from_obs."""
     import mujoco
 
+    make_render_current(env)
     seg = env.sim.render(size, size, camera_name=CAMERA_NAME, segmentation=True)[::-1]   # S x S x (type, id)
     classes = geom_classes(env) if classes is None else classes
     out = np.full(seg.shape[:2], len(SEG_CLASSES) - 1)

@@ -113,3 +113,20 @@ def test_relative_assets_path_works(monkeypatch, tmp_path):
     env.reset()
     assert env.geometry.path.is_absolute() and abs(env.object_pose()[0][2] - C.TABLE_TOP_Z) < 0.1
     env.close()
+
+
+def test_envs_of_two_objects_each_render_their_own_scene():
+    """robosuite makes a GL context current only when it creates it: without make_render_current
+    an env rendered through the context of the env made after it (04's rollout checks hold envs of
+    every training object; Mug D's camera then showed the floor from another viewpoint)."""
+    a = C.make_env("Mug D", 64, render=True)
+    a.set_next_placement(0.0)
+    first = C.image_from_obs(a.reset()).copy()
+    b = C.make_env("Pan", 64, render=True)
+    b.set_next_placement(1.0)
+    pan = C.image_from_obs(b.reset())
+    a.set_next_placement(0.0)
+    again = C.image_from_obs(a.reset())
+    assert np.array_equal(first, again)
+    assert np.abs(first.astype(int) - pan).mean() > 3            # the two scenes differ: the test can fail
+    a.close(), b.close()
