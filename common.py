@@ -2998,12 +2998,12 @@ class LivePolicy:
             images = np.stack([image_from_obs(o) for o in obs_list])
             obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
         s = torch.as_tensor(np.stack([proprio_from_obs(o) for o in obs_list]))  # B x 9
-        if self.history > 1:                                                      # B x 9K, as with_history
+        if self.history > 1:              # B x (9 + (K-1) c): with_history of this rollout's last K frames
             rows = []
             for j, i in enumerate(slots):
-                self.past[i] = ([s[j]] + self.past[i])[:self.history]           # newest first
-                rows.append(torch.cat([s[j]] + [(s[j] - self.past[i][min(k, len(self.past[i]) - 1)])[self.history_cols]
-                                                for k in range(1, self.history)]))
+                self.past[i] = (self.past[i] + [s[j]])[-self.history:]             # oldest first
+                rows.append(with_history(torch.stack(self.past[i]), np.array([0, len(self.past[i])]),
+                                         self.history, self.history_cols)[-1])
             s = torch.stack(rows)
         acts = []
         for j, i in enumerate(slots):   # row by row: GEMM kernels change their sums with the row
