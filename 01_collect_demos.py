@@ -55,6 +55,8 @@ def parse_args():
     p.add_argument("--image-size", type=int, help="square camera resolution in pixels; default: the preset's")
     p.add_argument("--out", type=Path, default=Path("demos"), help="output folder for <object>.npz")
     p.add_argument("--seed", type=int, default=0, help="seed of yaws, placements and expert noise")
+    p.add_argument("--camera", choices=sorted(C.CAMERAS), default=C.DEFAULT_CAMERA, help="the policy camera "
+                   "(common.CAMERAS); recorded in the demos, and 03-05 render through the same one")
     p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists (with --ceiling: remeasure objects already in the JSON)")
     p.add_argument("--dart", type=float, default=0.0, help="DART: std of Gaussian noise added to the executed "
                    "dx, dy, dz while the grip is not closing (action units; 0.1 = 5 mm per step); the recorded label stays the "
@@ -75,7 +77,7 @@ def parse_args():
 
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,
-                   noise: bool = True, parts: Path | None = None, budget=None):
+                   noise: bool = True, parts: Path | None = None, budget=None, camera: str = C.DEFAULT_CAMERA):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz.
     Each attempt is rehearsed with the camera off (the expert tries its ranked pinches until one
     lifts); only the pinch that lifted is replayed with the camera on and recorded. MuJoCo is
@@ -84,10 +86,10 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     collection continues where it stopped and writes the same file as an uninterrupted one.
     Returns (None, None) when `budget` (--stop-after) ends the run first."""
     rng = np.random.default_rng(seed)
-    env = C.make_env(name, image_size=image_size, render=True, seed=seed)
+    env = C.make_env(name, image_size=image_size, render=True, seed=seed, camera=camera)
     expert = C.ScriptedExpert(env, rng, noise=noise, tries=3)
     env.action_noise = dart                                      # DART: the executed actions are perturbed
-    ident = dict(seed=seed, image_size=image_size, dart=dart, noise=noise)
+    ident = dict(seed=seed, image_size=image_size, dart=dart, noise=noise, camera=camera)
     eps, state = C.load_episodes(parts, ident)                   # an interrupted run's episodes, in order
     attempts, t0, replay_s = 0, time.time(), 0.0
     if state:
@@ -145,7 +147,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
         grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_), turn_deg=np.asarray(episodes["turn_deg"]),
         source=np.full(len(eps), "scripted"), seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
-        control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec())))
+        control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec(camera))))
     return arrays, stats
 
 
@@ -245,7 +247,7 @@ def main():
     out = C.ensure_writable_dir(args.out)
     if args.teleop:                                              # a person's demos (common.record_teleop)
         C.record_teleop(args.teleop, args.objects or [], out, args.demos or 1, args.image_size or preset["image_size"],
-                        args.seed, args.teleop_sensitivity, keep_size=args.image_size is None)
+                        args.seed, args.teleop_sensitivity, keep_size=args.image_size is None, camera=args.camera)
         if args.export_hdf5 is not None:
             C.export_hdf5(out, folders[:1], args.export_hdf5)
         return
@@ -262,7 +264,8 @@ def main():
             shutil.rmtree(parts)
         with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
             arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
-                                           args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise, parts, budget)
+                                           args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise, parts, budget,
+                                           args.camera)
         if arrays is None:
             print(f"{C.display_name(folder)}: {C.STOPPED} (episodes so far in {parts})")
             break

@@ -59,27 +59,29 @@ def load_demo_images(path: Path, name: str, preset: str) -> tuple[np.ndarray, di
     """The demo's frames (T x H x W x 3 uint8) and the fields the features file copies."""
     demo = C.load_demos(path, name, preset)                     # npz or robomimic HDF5, checked
     images, starts = demo["images"], demo["episode_starts"]
-    return images, dict(episode_starts=starts.astype(np.int64), demo_image_size=np.int64(images.shape[1]))
+    return images, dict(episode_starts=starts.astype(np.int64), demo_image_size=np.int64(images.shape[1]),
+                        camera=np.str_(C.camera_view(demo)))
 
 
-def is_finished(path: Path, backbone: str, image_size: int, frames: int) -> bool:
+def is_finished(path: Path, backbone: str, image_size: int, frames: int, camera: str) -> bool:
     """A features file is finished when it was made with this backbone and input size from a demo
-    with this many frames (a recollected demo, or another backbone, is recomputed)."""
+    with this many frames and camera (a recollected demo, or another backbone, is recomputed)."""
     if not path.exists():
         return False
     try:
         with np.load(path, allow_pickle=False) as f:
-            made = (str(f["backbone"]), int(f["image_size"]), int(f["frames"]))
+            made = (str(f["backbone"]), int(f["image_size"]), int(f["frames"]),
+                    str(f["camera"]) if "camera" in f.files else C.DEFAULT_CAMERA)
             if "cls" not in f.files:
                 print(f"{path} predates the [CLS]/GeM outputs; recomputing it")
                 return False
     except (OSError, KeyError, ValueError):
         print(f"{path} is unreadable or lacks backbone/image_size/frames; recomputing it")
         return False
-    if made == (backbone, image_size, frames):
+    if made == (backbone, image_size, frames, camera):
         return True
-    print(f"{path} was made with {made[0]} at {made[1]} px from {made[2]} frames; recomputing for "
-          f"{backbone} at {image_size} px from {frames} frames")
+    print(f"{path} was made with {made[0]} at {made[1]} px from {made[2]} frames ({made[3]} camera); recomputing "
+          f"for {backbone} at {image_size} px from {frames} frames ({camera} camera)")
     return False
 
 
@@ -123,7 +125,7 @@ def main():
     for name, folder, demo_path in zip(names, folders, demo_paths):
         path = out / f"{folder}.npz"
         images, copied = load_demo_images(demo_path, name, args.preset)
-        if not args.force and is_finished(path, args.backbone, image_size, len(images)):
+        if not args.force and is_finished(path, args.backbone, image_size, len(images), str(copied["camera"])):
             print(f"{path} exists, skipping {name!r} (pass --force to recompute)")
             continue
         t0, c0 = time.perf_counter(), time.process_time()

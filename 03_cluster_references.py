@@ -81,7 +81,7 @@ def census(args, names) -> None:
     refs = C.load_npz(args.out, "python 03_cluster_references.py")
     vit = C.ViTStateEncoder("dvk", str(refs["backbone"]), refs["reference_features"], int(refs["image_size"]))
     with np.load(args.demos / f"{C.folder_name(names[0])}.npz") as d:
-        size = int(d["image_size"])
+        size, camera = int(d["image_size"]), C.camera_view(d)
     sets = {"expert, training objects": [(n, None) for n in names]}
     if args.census_policy:
         pol = C.load_policy(args.census_policy, "python 04_train_bc.py")
@@ -90,7 +90,7 @@ def census(args, names) -> None:
     for label, jobs in sets.items():
         counts = np.zeros((len(refs["reference_features"]), len(C.SEG_CLASSES)), np.int64)
         for name, pol in jobs:
-            envs = [C.make_env(name, size, render=True, seed=i) for i in range(2)]
+            envs = [C.make_env(name, size, render=True, seed=i, camera=camera) for i in range(2)]
             probe = C.KeypointCensus(C.ExpertPolicy(envs) if pol is None else C.make_live_policy(*pol), vit, int(refs["grid"]))
             C.run_lockstep(envs, probe, C.even_yaws(args.census_rollouts), C.HORIZON)
             for e in envs:

@@ -169,10 +169,10 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
         raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
                          f"({made[2]}x{made[2]} grid) but {args.references} was clustered from {want[0]} at "
                          f"{want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
-    if len(demo["actions"]) != len(feat["keys"]):
+    if len(demo["actions"]) != len(feat["keys"]) or str(feat.get("camera", C.DEFAULT_CAMERA)) != C.camera_view(demo):
         redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
-        raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames but {len(feat['keys'])} feature frames; "
-                         f"rerun {redo}")
+        raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames ({C.camera_view(demo)} camera) but "
+                         f"{len(feat['keys'])} feature frames ({feat.get('camera', C.DEFAULT_CAMERA)} camera); rerun {redo}")
     args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
     return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
 
@@ -193,9 +193,9 @@ def build_dataset(names, args, refs, resize):
         proprio.append(torch.as_tensor(demo["proprio"][:T], dtype=torch.float32))   # T x 9
         actions.append(torch.as_tensor(demo["actions"][:T], dtype=torch.float32))   # T x 4
         starts += [starts[-1] + int(t) for t in bounds[1:n_demos + 1]]
-        cam.add(int(demo["image_size"]))
+        cam.add((int(demo["image_size"]), C.camera_view(demo)))
     if len(cam) != 1:
-        raise C.DVKError(f"the demos were recorded at different camera sizes {sorted(cam)}; recollect them")
+        raise C.DVKError(f"the demos were recorded with different cameras (size, view) {sorted(cam)}; recollect them")
     X = torch.cat(obs)
     if not X.dtype == torch.uint8 and not torch.isfinite(X).all():
         raise C.DVKError("the visual states contain NaN/inf; re-extract the features with 02_extract_features.py --force")
@@ -274,7 +274,7 @@ def train(args, budget):
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
-    X, S, Y, starts, camera_size = build_dataset(names, args, refs, resize)
+    X, S, Y, starts, (camera_size, camera) = build_dataset(names, args, refs, resize)
     run_dir = C.ensure_writable_dir(args.runs / name)          # after the inputs are checked: no empty run folder
     Y = C.chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
     if args.history < 1 or args.chunk < 1:
@@ -287,13 +287,13 @@ def train(args, budget):
     model.set_normalisation(None if image else X, S)
     print(f"{C.method_label(method)}: {len(X)} frames ({len(starts) - 1} episodes) of {', '.join(names)}; "
           f"visual input {tuple(X.shape[1:])}, policy input {model.in_dim}, "
-          f"{sum(p.numel() for p in model.parameters() if p.requires_grad):,} trainable weights, camera {camera_size} px")
+          f"{sum(p.numel() for p in model.parameters() if p.requires_grad):,} trainable weights, {camera} camera {camera_size} px")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg["lr"], fused=True)  # one kernel per step
     meta = dict(method=method, encoder=args.encoder, head=args.head,
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
-                vit_dtype=getattr(args, "vit_dtype", "bf16"), matmul_dtype=args.matmul_dtype, camera_image_size=camera_size, train_objects=[C.folder_name(n) for n in names],
+                vit_dtype=getattr(args, "vit_dtype", "bf16"), matmul_dtype=args.matmul_dtype, camera_image_size=camera_size, camera=camera, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 
@@ -301,7 +301,8 @@ def train(args, budget):
     envs_by_object, vit_cache = {}, {}
     if cfg["eval_rollouts"] > 0:
         n_env = max(1, min(args.envs, cfg["eval_rollouts"]))
-        envs_by_object = {n: [C.make_env(n, camera_size, render=not privileged, seed=args.seed + i) for i in range(n_env)]
+        envs_by_object = {n: [C.make_env(n, camera_size, render=not privileged, seed=args.seed + i, camera=camera)
+                              for i in range(n_env)]
                           for n in names}
 
     # 5. training loop: eq. 3 (MSE) or the GMM's NLL; every eval_every epochs a rollout check, keep the best

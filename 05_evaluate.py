@@ -139,10 +139,11 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
     Returns the recorded first rollout (seed 0's yaw 0, keypoints drawn) or None."""
     meta0 = next(iter(policies.values()))[1] if policies else None
     size = meta0["camera_image_size"] if meta0 else 96
+    camera = meta0.get("camera", C.DEFAULT_CAMERA) if meta0 else C.DEFAULT_CAMERA       # the demos' camera
     n_env = max(1, min(args.envs, max(sum(s == t for t, _ in todo) for s, _ in todo)))
     render = not args.expert and not (meta0 and meta0["encoder"] in C.PRIVILEGED_STATES)    # state-mlp: no camera
-    envs = (C.start_env_workers(folder, size, n_env, render=render) if args.workers
-            else [C.make_env(folder, size, render=render, seed=i) for i in range(n_env)])
+    envs = (C.start_env_workers(folder, size, n_env, render=render, camera=camera) if args.workers
+            else [C.make_env(folder, size, render=render, seed=i, camera=camera) for i in range(n_env)])
     yaws, recorded, vit_cache, n_done = C.even_yaws(cfg["rollouts"]), None, {}, 0
     try:
         with C.progress(desc=f"{info['group']} {info['name']}", unit="step", total=len(todo) * cfg["horizon"]) as bar:

@@ -264,13 +264,13 @@ def _episode_fields(demo: dict) -> list[str]:
             and np.ndim(v) >= 1 and len(v) == E]
 
 
-def hdf5_env_args(folder: str, image_size: int) -> dict:
+def hdf5_env_args(folder: str, image_size: int, camera: str | None = None) -> dict:
     """robomimic's env metadata for our task: what make_env builds (robosuite.make kwargs)."""
     _import_robosuite()
     import robosuite
 
     return dict(env_name=HDF5_ENV_NAME, env_version=robosuite.__version__, type=ROBOSUITE_ENV_TYPE,
-                env_kwargs=dict(object_name=folder, robots=["Panda"], controller_configs=osc_position_config(),
+                env_kwargs=dict(object_name=folder, camera_view=camera or DEFAULT_CAMERA, robots=["Panda"], controller_configs=osc_position_config(),
                                 use_camera_obs=True, has_renderer=False, has_offscreen_renderer=True,
                                 camera_names=[CAMERA_NAME], camera_heights=image_size, camera_widths=image_size,
                                 camera_depths=False, control_freq=CONTROL_HZ, horizon=HORIZON, ignore_done=True,
@@ -292,7 +292,7 @@ def save_hdf5(path: Path, demo: dict, seed: int = 0) -> None:
     def write(tmp):
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
-            data.attrs["env_args"] = json.dumps(hdf5_env_args(folder, S), indent=4)
+            data.attrs["env_args"] = json.dumps(hdf5_env_args(folder, S, camera_view(demo)), indent=4)
             data.attrs["total"] = int(starts[-1])
             for k, v in demo.items():                      # file-level fields: seed, camera, object, ...
                 if k not in FRAME_FIELDS and k != "episode_starts" and k not in per_episode:
@@ -587,7 +587,8 @@ class LiveView:
 
 
 def record_teleop(kind: str, names: list[str], out_dir: Path, n_demos: int, image_size: int, seed: int,
-                  sensitivity: float = 1.0, keep_size: bool = True, max_steps: int = TELEOP_STEPS) -> Path:
+                  sensitivity: float = 1.0, keep_size: bool = True, max_steps: int = TELEOP_STEPS,
+                  camera: str | None = None) -> Path:
     """01 --teleop: a person drives the arm at the control rate while watching the camera; each
     episode that lifts the object is appended to <out>/<folder>.npz (source "teleop") at once, so a
     crash loses at most the episode in progress. Attempts end on success, on the reset key, or
@@ -603,7 +604,8 @@ def record_teleop(kind: str, names: list[str], out_dir: Path, n_demos: int, imag
     old = load_npz(path, "") if path.exists() else None
     if old is not None and keep_size:                     # added demos match the file's camera size
         image_size = int(old["image_size"])
-    env = make_env(name, image_size=image_size, render=True, seed=seed)
+    camera = (camera or DEFAULT_CAMERA) if old is None else camera_view(old)   # ... and its camera
+    env = make_env(name, image_size=image_size, render=True, seed=seed, camera=camera)
     device = open_device(kind, env, sensitivity)
     view = LiveView()
     kept, attempt, E0 = 0, 0, 0 if old is None else len(old["episode_starts"]) - 1
@@ -648,7 +650,7 @@ def record_teleop(kind: str, names: list[str], out_dir: Path, n_demos: int, imag
                        actions=np.stack(actions), episode_starts=np.array([0, len(actions)], dtype=np.int64),
                        yaw=np.array([yaw]), xy=xy[None], source=np.array(["teleop"]),
                        seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(folder),
-                       control_hz=np.int64(CONTROL_HZ), camera=np.str_(json.dumps(camera_spec())))
+                       control_hz=np.int64(CONTROL_HZ), camera=np.str_(json.dumps(camera_spec(camera))))
             old = merge_demos(old, new)
             save_npz_atomic(path, **old)
             kept += 1
@@ -974,11 +976,19 @@ LIFT_SUCCESS_M = 0.10        # success: object raised >= 10 cm above where it re
 HORIZON = 200                # steps (10 s); the expert's successful episodes take 94-100 steps
 CAMERA_NAME = "dvk_cam"
 START_EEF = (-0.20, 0.0, 1.13)  # gripper start: behind the object and above the tallest one
-# Looks at a point 12 cm above the table centre from the front-right, slightly wide, so the whole
-# episode (approach from above, object lifted 15 cm) stays in view with little background.
-CAMERA_POS = (0.42, 0.14, 1.18)
-CAMERA_TARGET = (0.0, 0.0, TABLE_TOP_Z + 0.13)
-CAMERA_FOVY = 45.0
+# The policy camera, (pos, look-at target, vertical field of view in degrees), chosen with 01 --camera
+# and recorded in every demos file; 03, 04 and 05 render through the camera the demos were taken with.
+#   front: a point 12 cm above the table centre from the front-right, slightly wide, so the whole
+#          episode (approach from above, object lifted 15 cm) stays in view; the robot's black base
+#          fills the top of every frame (29 of the cpu run's 50 keypoints sat mostly on robot or
+#          background, issue 11).
+#   side:  from the robot's left, 40 cm up, looking down across the table: the base is out of view,
+#          the table (not a wall) is behind the object, the hand does not hide the object while it
+#          closes; the start pose is just above the top edge (the approach enters within ~10 steps).
+CAMERAS = {"front": ((0.42, 0.14, 1.18), (0.0, 0.0, TABLE_TOP_Z + 0.13), 45.0),
+           "side": ((0.0, 0.45, 1.27), (-0.05, 0.0, TABLE_TOP_Z + 0.10), 40.0)}
+DEFAULT_CAMERA = "front"
+CAMERA_POS, CAMERA_TARGET, CAMERA_FOVY = CAMERAS[DEFAULT_CAMERA]
 
 
 def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -1000,8 +1010,20 @@ def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return quat
 
 
-def camera_spec() -> dict:
-    return dict(name=CAMERA_NAME, pos=list(CAMERA_POS), target=list(CAMERA_TARGET), fovy=CAMERA_FOVY)
+def camera_spec(view: str = DEFAULT_CAMERA) -> dict:
+    pos, target, fovy = CAMERAS[view]
+    return dict(name=CAMERA_NAME, view=view, pos=list(pos), target=list(target), fovy=fovy)
+
+
+def camera_view(demo: dict) -> str:
+    """The CAMERAS view a demos dict was recorded with (its `camera` field; files from before
+    --camera, or without the field, were taken with the front camera)."""
+    spec = json.loads(str(demo["camera"])) if "camera" in demo else {}
+    view = spec.get("view", DEFAULT_CAMERA)
+    if view not in CAMERAS:
+        raise DVKError(f"the demos were recorded with camera {view!r}, which this code does not know "
+                       f"(known: {', '.join(CAMERAS)}); recollect them with 01 --camera")
+    return view
 
 
 def yaw_quat(yaw: float) -> np.ndarray:
@@ -1020,11 +1042,13 @@ def _import_robosuite():
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
-def make_env(name: str, image_size: int = 128, render: bool = True, seed: int = 0):
+def make_env(name: str, image_size: int = 128, render: bool = True, seed: int = 0, camera: str = DEFAULT_CAMERA):
     """The one place an environment is created. render=False skips the camera (the expert's
-    success sweep does not need images)."""
+    success sweep does not need images); camera is a CAMERAS view."""
     _import_robosuite()
-    return GraspLiftEnv(object_name=name, robots="Panda", controller_configs=osc_position_config(),
+    if camera not in CAMERAS:
+        raise DVKError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
+    return GraspLiftEnv(object_name=name, camera_view=camera, robots="Panda", controller_configs=osc_position_config(),
                         use_camera_obs=render, has_renderer=False, has_offscreen_renderer=render,
                         camera_names=CAMERA_NAME, camera_heights=image_size, camera_widths=image_size,
                         control_freq=CONTROL_HZ, horizon=HORIZON, ignore_done=True, hard_reset=False,
@@ -1062,8 +1086,8 @@ def _grasp_lift_env_class():
         """Grasp the object and lift it. The object is placed at the table centre with a yaw and
         a small xy offset chosen by the caller through set_next_placement() before reset()."""
 
-        def __init__(self, object_name: str, **kwargs):
-            self.object_name = object_name
+        def __init__(self, object_name: str, camera_view: str = DEFAULT_CAMERA, **kwargs):
+            self.object_name, self.camera_view = object_name, camera_view
             self.table_full_size = (0.8, 0.8, 0.05)
             self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
             self.next_yaw, self.next_xy = 0.0, np.zeros(2)
@@ -1114,8 +1138,8 @@ def _grasp_lift_env_class():
             arena = TableArena(table_full_size=self.table_full_size, table_friction=(1.0, 5e-3, 1e-4),
                                table_offset=self.table_offset)
             arena.set_origin([0, 0, 0])
-            arena.set_camera(CAMERA_NAME, CAMERA_POS, look_at_quat(CAMERA_POS, CAMERA_TARGET),
-                             camera_attribs={"fovy": str(CAMERA_FOVY)})
+            pos, target, fovy = CAMERAS[self.camera_view]
+            arena.set_camera(CAMERA_NAME, pos, look_at_quat(pos, target), camera_attribs={"fovy": str(fovy)})
             self.obj, self.geometry = build_object(self.object_name)
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=self.obj)
             # Fast rendering: no multisampling and no reflections, ~4x cheaper per frame (~120 -> ~30 ms CPU).
@@ -3226,8 +3250,9 @@ class EnvWorker:
     only; a dead worker raises WorkerError and is restarted by its next reset()."""
 
     def __init__(self, name: str, image_size: int = 128, render: bool = True, seed: int = 0,
-                 timeout: float = 600.0, wait: bool = True, nice: int = WORKER_NICE):
-        self._kwargs, self._timeout = dict(name=name, image_size=image_size, render=render, seed=seed), timeout
+                 timeout: float = 600.0, wait: bool = True, nice: int = WORKER_NICE, camera: str = DEFAULT_CAMERA):
+        self._kwargs = dict(name=name, image_size=image_size, render=render, seed=seed, camera=camera)
+        self._timeout = timeout
         self._nice = nice
         self._proc = self._conn = self._pending = self._placement = None
         self._success, self.pid = None, None
@@ -3362,12 +3387,13 @@ class EnvWorkers(list):
         self.close()
 
 
-def start_env_workers(name: str, image_size: int = 128, n: int = 1, render: bool = True, nice: int = WORKER_NICE) -> EnvWorkers:
+def start_env_workers(name: str, image_size: int = 128, n: int = 1, render: bool = True, nice: int = WORKER_NICE,
+                      camera: str = DEFAULT_CAMERA) -> EnvWorkers:
     """n workers for one object, seeds 0..n-1 like in-process envs, building their envs in parallel."""
     workers = EnvWorkers()
     try:
         for seed in range(n):
-            workers.append(EnvWorker(name, image_size, render, seed, wait=False, nice=nice))
+            workers.append(EnvWorker(name, image_size, render, seed, wait=False, nice=nice, camera=camera))
         for w in workers:
             w.wait_ready()
     except BaseException:

@@ -54,7 +54,7 @@ def test_layout_key_by_key(exported):
             env = json.loads(h["data"].attrs["env_args"])
             assert env["env_name"] == C.HDF5_ENV_NAME and env["type"] == 1
             kw = env["env_kwargs"]
-            assert kw["object_name"] == f and kw["camera_names"] == [C.CAMERA_NAME] and kw["camera_heights"] == S
+            assert kw["object_name"] == f and kw["camera_view"] == "front" and kw["camera_names"] == [C.CAMERA_NAME] and kw["camera_heights"] == S
             assert kw["control_freq"] == C.CONTROL_HZ and kw["controller_configs"]["body_parts"]["right"]["type"] == "OSC_POSITION"
             assert int(h["data"].attrs["total"]) == starts[-1]
             names = sorted(h["data"], key=lambda k: int(k[5:]))

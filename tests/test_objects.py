@@ -1,5 +1,6 @@
 """Every object folder in $DVK_ASSETS builds into the benchmark scene, rests on the table and
 renders a non-blank image; the object table and splits match the paper (Sec. V)."""
+import json
 import os
 from pathlib import Path
 
@@ -82,7 +83,7 @@ def test_names_that_cannot_be_gso_folders_never_reach_the_network(monkeypatch, n
 
 def test_look_at_quat_is_finite_looking_straight_down():
     import mujoco
-    for pos, target in [((0, 0, 2), (0, 0, 0)), ((0, 0, 0), (0, 0, 2)), (C.CAMERA_POS, C.CAMERA_TARGET)]:
+    for pos, target in [((0, 0, 2), (0, 0, 0)), ((0, 0, 0), (0, 0, 2)), *((pos, target) for pos, target, _ in C.CAMERAS.values())]:
         q = C.look_at_quat(pos, target)
         R = np.zeros(9)
         mujoco.mju_quat2Mat(R, q)
@@ -130,3 +131,36 @@ def test_envs_of_two_objects_each_render_their_own_scene():
     assert np.array_equal(first, again)
     assert np.abs(first.astype(int) - pan).mean() > 3            # the two scenes differ: the test can fail
     a.close(), b.close()
+
+
+def base_and_object_pixels(camera: str, size: int = 64) -> tuple[int, int]:
+    """Pixels of the robot's base (mount, pedestal, link 0) and of the object at reset."""
+    import mujoco
+    env = C.make_env("Mug D", size, render=True, camera=camera)
+    env.set_next_placement(0.0)
+    env.reset()
+    m = env.sim.model
+    seg = env.sim.render(size, size, camera_name=C.CAMERA_NAME, segmentation=True)
+    geoms = seg[..., 1][seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM)]
+    bodies = [m.body_id2name(int(m.geom_bodyid[g])) or "" for g in geoms]
+    env.close()
+    return (sum(b.startswith(("fixed_mount0_", "robot0_base", "robot0_link0")) for b in bodies),
+            sum(b.startswith("obj_") for b in bodies))
+
+
+def test_side_camera_frames_the_workspace_without_the_robot_base():
+    """Issue 11: the front camera's keypoints sat mostly on the robot; the side camera keeps the
+    base out of the frame and the object in it."""
+    front, side = base_and_object_pixels("front"), base_and_object_pixels("side")
+    assert front[0] > 0.05 * 64 * 64 and front[1] > 0             # the base fills part of the front view
+    assert side[0] == 0 and side[1] > 0.03 * 64 * 64
+
+
+def test_the_demos_camera_is_read_back_and_checked():
+    spec = json.dumps(C.camera_spec("side"))
+    assert C.camera_view({"camera": spec}) == "side"
+    assert C.camera_view({}) == C.camera_view({"camera": json.dumps({"name": C.CAMERA_NAME})}) == "front"
+    with pytest.raises(C.DVKError, match="camera 'top'"):
+        C.camera_view({"camera": json.dumps({"view": "top"})})
+    with pytest.raises(C.DVKError, match="unknown camera"):
+        C.make_env("Mug D", camera="top")

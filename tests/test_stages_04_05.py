@@ -26,7 +26,7 @@ def test_policy_file_holds_what_evaluation_needs(chain):
     model, meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
     refs = np.load(chain["features"] / "references.npz")
     assert meta["backbone"] == str(refs["backbone"]) and meta["vit_image_size"] == 112
-    assert meta["camera_image_size"] == 96 and meta["in_dim"] == 2 * len(refs["reference_features"]) + 9
+    assert meta["camera_image_size"] == 96 and meta["camera"] == "front" and meta["in_dim"] == 2 * len(refs["reference_features"]) + 9
     assert np.allclose(meta["references"].numpy(), refs["reference_features"])
     assert meta["train_objects"] == ["Room_Essentials_Mug_White_Yellow", "Craftsman_Grip_Screwdriver_Phillips_Cushion"]
     assert float(model.in_std.min()) > 0 and meta["config"]["epochs"] == 20
