@@ -47,8 +47,8 @@ def parse_args():
     p.add_argument("--fold", type=int, default=0, help="intra only: fold 0..3 (test mug A..D left out)")
     p.add_argument("--features", type=Path, default=Path("features"), help="folder of stage 02's <folder>.npz")
     p.add_argument("--demos", type=Path, default=Path("demos"), help="folder of stage 01's <folder>.npz (figure images)")
-    p.add_argument("--out", type=Path, help="output references file; default features/references.npz "
-                   "(intra: features/references_intra<fold>.npz)")
+    p.add_argument("--out", type=Path, help="output references file; default <features>/references.npz "
+                   "(intra: <features>/references_intra<fold>.npz)")
     p.add_argument("--figures", type=Path, help="folder for the two PNGs; default: figures/ beside --out")
     p.add_argument("--M", type=int, default=C.M_CANDIDATES, help="M: K-Means candidate clusters (paper: 100)")
     p.add_argument("--m", type=int, default=C.M_KEEP, help="m: reference features kept, the most voted (paper: 50)")
@@ -281,7 +281,7 @@ def main():
     fold = C.intra_fold(args.fold) if intra else None
     names = args.objects or (fold["train"] if intra else C.PRESETS[args.preset]["objects"])
     names = [C.canonical_name(n) for n in names]
-    args.out = args.out or C.default_references(args.benchmark, args.fold)
+    args.out = args.out or C.default_references(args.benchmark, args.fold, args.features)
     folders = [C.known_folder(n) for n in names]
     every = args.every or C.PRESETS[args.preset]["cluster_every"]
     if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:

@@ -9,7 +9,7 @@ again. An MLP pi(s, K(I)) is fitted to the expert actions with the BC loss (pape
     argmin_theta  E_(I, s, a) ~ D_E  || pi(s, K(I)) - a ||^2
 
 with Adam. One training loop serves every method = --encoder x --head (common.BCPolicy):
-    encoders  dvk (K(I)); cls, cls_gem (the same ViT's [CLS] / [CLS] ++ GeM-pooled patch tokens,
+    encoders  dvk (K(I)); dvk_sub (K(I) refined between patch centres, common.subpatch_offsets); cls, cls_gem (the same ViT's [CLS] / [CLS] ++ GeM-pooled patch tokens,
               paper Table III; saved by stage 02 too); scratch (robomimic: ResNet-18 + spatial
               softmax (32 keypoints) + linear 64, random 76/84 crops, trained on the demo images);
               sl, dino, r3m (frozen pretrained ResNet-50 + spatial softmax), mvp, vc1, soup (frozen
@@ -91,11 +91,11 @@ def parse_args():
     p.add_argument("--demos", type=Path, default=Path("demos"), help="stage 01's <folder>.npz (proprio, "
                    "actions, images) or <folder>.hdf5, or one robomimic .hdf5 file (01 --export-hdf5)")
     p.add_argument("--features", type=Path, default=Path("features"), help="stage 02's <folder>.npz (keys, cls, gem)")
-    p.add_argument("--references", type=Path, help="stage 03's references; default features/references.npz "
-                   "(intra: features/references_intra<fold>.npz)")
+    p.add_argument("--references", type=Path, help="stage 03's references; default <features>/references.npz "
+                   "(intra: <features>/references_intra<fold>.npz)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="parent folder of runs/<name>/")
     p.add_argument("--name", help="run name; default <benchmark>[<fold>]_<method>_s<seed>, e.g. inter_dvk-mlp_s0")
-    p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), "
+    p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), dvk_sub (K(I) between patch centres), "
                    "cls / cls_gem (Table III), scratch (ResNet-18 + spatial softmax), sl/dino/r3m/mvp/vc1/soup (pretrained)")
     p.add_argument("--head", choices=list(C.HEADS), default="mlp", help="policy head: mlp (eq. 3) or rnn (LSTM + GMM)")
     p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
@@ -253,7 +253,7 @@ def train(args, budget):
             cfg[k] = getattr(args, k)
     names = C.demo_objects(args.demos, args.objects) or training_objects(args)   # an .hdf5: its object
     intra = args.benchmark == "intra"
-    args.references = args.references or C.default_references(args.benchmark, args.fold)
+    args.references = args.references or C.default_references(args.benchmark, args.fold, args.features)
     privileged = args.encoder in C.PRIVILEGED_STATES                 # state-mlp: no references needed
     refs = {"reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0,
             "grid": 0} if privileged else load_references(args.references, args)

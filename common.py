@@ -709,9 +709,9 @@ def intra_fold(k: int) -> dict:
     return INTRA_FOLDS[k]
 
 
-def default_references(benchmark: str, fold: int) -> Path:
-    """Where stage 03 writes, and stage 04 reads, a split's references."""
-    return Path("features") / (f"references_intra{fold}.npz" if benchmark == "intra" else "references.npz")
+def default_references(benchmark: str, fold: int, features: Path = Path("features")) -> Path:
+    """Where stage 03 writes, and stage 04 reads, a split's references: beside the features."""
+    return Path(features) / (f"references_intra{fold}.npz" if benchmark == "intra" else "references.npz")
 # Inter-class (Sec. V): train on the yellow mug, the pan and the screwdriver; test on the rest.
 INTER_TRAIN = ["Mug D", "Pan", "Screwdriver"]
 INTER_TEST = [name for name in PAPER_OBJECTS if name not in INTER_TRAIN]  # 21 unseen objects
@@ -2304,9 +2304,30 @@ def patch_coords(idx, N):
     return torch.stack([2 * (col + 0.5) / N - 1, 2 * (row + 0.5) / N - 1], dim=-1)
 
 
-def keypoints_from_keys(keys, reference_features, chunk: int = 256):
+def subpatch_offsets(sim, idx, N):
+    """Where between patch centres the similarity peaks: a parabola through the argmax patch and
+    its two neighbours, along the row and along the column, has its vertex at
+    offset = (s[-1] - s[+1]) / (2 (s[-1] - 2 s[0] + s[+1])), clipped to +-1/2 patch (0 at the grid's
+    edge or where the three values are not concave). The paper reports only the patch (Sec. IV);
+    with 14 px patches that is 2-3 cm of table, coarser than the 4 mm a pinch allows (issue 11).
+    sim: P x m similarities of one frame, idx: m argmax patches. Returns m x 2 offsets (x, y) in patches."""
+    S = sim.T.reshape(-1, N, N)                                            # m x N x N
+    row, col, k = idx // N, idx % N, torch.arange(len(idx))
+    out = torch.zeros(len(idx), 2)
+    for axis, (pos, step) in enumerate(((col, (0, 1)), (row, (1, 0)))):
+        inner = (pos > 0) & (pos < N - 1)
+        r, c = row.clamp(step[0], N - 1 - step[0]), col.clamp(step[1], N - 1 - step[1])
+        lo, mid, hi = S[k, r - step[0], c - step[1]], S[k, r, c], S[k, r + step[0], c + step[1]]
+        curv = lo - 2 * mid + hi                                           # < 0 at a strict peak
+        off = torch.where(curv < 0, 0.5 * (lo - hi) / curv.clamp(max=-1e-12), torch.zeros_like(curv))
+        out[:, axis] = torch.where(inner, off.clamp(-0.5, 0.5), torch.zeros_like(off))
+    return out
+
+
+def keypoints_from_keys(keys, reference_features, chunk: int = 256, subpatch: bool = False):
     """For each reference f_k, the patch of highest cosine similarity (the paper's equation prints
-    argmin, the text says 'closest': it is the argmax of the similarity).
+    argmin, the text says 'closest': it is the argmax of the similarity); subpatch=True moves it
+    to the similarity's peak between patch centres (subpatch_offsets; encoder 'dvk_sub').
 
     keys: T x N x N x D or T x P x D (any float dtype; computed in float32);
     reference_features: m x D. Returns keypoints_xy float32 T x m x 2 in [-1, 1] (see patch_coords).
@@ -2327,8 +2348,11 @@ def keypoints_from_keys(keys, reference_features, chunk: int = 256):
         h = F.normalize(keys[i:i + chunk].float(), dim=-1)                 # t x P x D
         # one P x D @ D x m product per frame: the same GEMM shape whatever the batch, so a frame's
         # keypoints do not depend on the frames beside it (near-ties would flip with the kernel)
-        idx = torch.stack([(f @ F_.T).argmax(0) for f in h])              # t x m
+        sims = [f @ F_.T for f in h]                                       # t x (P x m)
+        idx = torch.stack([s.argmax(0) for s in sims])                     # t x m
         out[i:i + chunk] = patch_coords(idx, N)
+        if subpatch:
+            out[i:i + chunk] += 2 / N * torch.stack([subpatch_offsets(s, j, N) for s, j in zip(sims, idx)])
     return out
 
 
@@ -2345,7 +2369,8 @@ def keypoints_from_keys(keys, reference_features, chunk: int = 256):
 # ---------------------------------------------------------------------------------------------
 # --- methods -----------------------------------------------------------------------------------
 
-VIT_STATES = {"dvk": "DVK", "cls": "[CLS]", "cls_gem": "[CLS]+GeM"}   # frozen ViT-S, stage-02 outputs
+VIT_STATES = {"dvk": "DVK", "dvk_sub": "DVK sub-patch", "cls": "[CLS]", "cls_gem": "[CLS]+GeM"}   # frozen ViT-S, stage-02 outputs
+KEYPOINT_STATES = ("dvk", "dvk_sub")      # K(I): the paper's patch argmax, or refined between patches
 IMAGE_ENCODERS = {"scratch": "Scratch", "sl": "SL", "dino": "DINO", "r3m": "R3M",     # see pixels
                   "mvp": "MVP", "vc1": "VC-1", "soup": "Soup"}
 PRIVILEGED_STATES = {"state": "State"}      # the simulator's object pose: BC's upper bound, no vision
@@ -2375,7 +2400,7 @@ def method_id(encoder: str, head: str, M: int = M_CANDIDATES, m: int = M_KEEP) -
     """'dvk-mlp', 'scratch-rnn', ...; DVK with other M/m than the paper's default (Table III
     ablation) gets them in its id: 'dvk-mlp-M25m12'."""
     mid = f"{encoder.replace('_', '')}-{head}"
-    return mid + (f"-M{M}m{m}" if encoder == "dvk" and (M, m) != (M_CANDIDATES, M_KEEP) else "")
+    return mid + (f"-M{M}m{m}" if encoder in KEYPOINT_STATES and (M, m) != (M_CANDIDATES, M_KEEP) else "")
 
 
 def parse_method(mid: str) -> tuple[str, str, int | None, int | None]:
@@ -2408,8 +2433,8 @@ def references_digest(refs) -> str:
 def vit_state_offline(kind: str, features: dict, references) -> torch.Tensor:
     """The visual state of every demo frame from stage 02's saved outputs (no ViT call):
     dvk: K(I), the m keypoints flattened (T x 2m); cls: T x 384; cls_gem: [CLS] ++ GeM, T x 768."""
-    if kind == "dvk":
-        return keypoints_from_keys(features["keys"], references).flatten(1)        # T x 2m
+    if kind in KEYPOINT_STATES:
+        return keypoints_from_keys(features["keys"], references, subpatch=kind == "dvk_sub").flatten(1)   # T x 2m
     if "cls" not in features:
         raise DVKError("these features lack the [CLS]/GeM outputs; re-run 02_extract_features.py --force")
     cls = torch.as_tensor(np.asarray(features["cls"], np.float32))                # T x 384
@@ -2443,9 +2468,10 @@ class ViTStateEncoder:
         """B x H x W x 3 uint8 -> (state B x D, keypoints B x m x 2 or None)."""
         t = time.perf_counter()
         f = extract_features(self.model, images_uint8, self.image_size, batch_size=len(images_uint8),
-                             dtype=self.dtype, show_progress=False, pooled=self.kind != "dvk")
+                             dtype=self.dtype, show_progress=False, pooled=self.kind not in KEYPOINT_STATES)
         feats = dict(zip(("keys", "saliency", "cls", "gem"), f))
-        kp = keypoints_from_keys(feats["keys"], self.references) if self.kind == "dvk" else None  # B x m x 2
+        kp = (keypoints_from_keys(feats["keys"], self.references, subpatch=self.kind == "dvk_sub")
+              if self.kind in KEYPOINT_STATES else None)                                        # B x m x 2
         state = kp.flatten(1) if kp is not None else vit_state_offline(self.kind, feats, None)
         self.seconds += time.perf_counter() - t
         return state, kp

@@ -388,3 +388,25 @@ def test_features_do_not_depend_on_the_batch(imgfocus, imgfocus_bf16, camera_fra
             assert torch.equal(keypoints_from_keys(parts[0][i:i + bs], refs), kp[i:i + bs])
     keys_only = extract_features(model, camera_frames[5:6], size, batch_size=1, show_progress=False)
     assert np.array_equal(keys_only[0], whole[0][5:6]) and np.array_equal(keys_only[1], whole[1][5:6])
+
+
+def test_subpatch_keypoints_find_a_peak_between_patch_centres():
+    """A similarity bump planted at a fractional patch position: the argmax reports the nearest
+    patch centre (up to half a patch off), the sub-patch keypoint its true place (dvk_sub)."""
+    N, rng = 8, np.random.default_rng(0)
+    ref = torch.tensor([[1.0, 0.0, 0.0]])                                  # m = 1 reference, D = 3
+    for _ in range(20):
+        x0, y0 = rng.uniform(1.5, N - 2.5, 2)                              # in patch units, inside the grid
+        r, c = np.meshgrid(np.arange(N), np.arange(N), indexing="ij")
+        angle = 0.05 * np.hypot(c - x0, r - y0)                            # cos(angle): a smooth peak at (x0, y0)
+        keys = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], -1)[None]   # 1 x N x N x 3
+        want = 2 * (np.array([x0, y0]) + 0.5) / N - 1                      # patch_coords' convention
+        coarse = keypoints_from_keys(torch.tensor(keys, dtype=torch.float32), ref)[0, 0].numpy()
+        fine = keypoints_from_keys(torch.tensor(keys, dtype=torch.float32), ref, subpatch=True)[0, 0].numpy()
+        assert np.abs(fine - want).max() < 0.02 * 2 / N                    # within 2% of a patch
+        assert np.allclose(coarse, 2 * (np.round([x0, y0]) + 0.5) / N - 1)  # the argmax: the nearest centre
+    edge = np.zeros((1, N, N, 3), np.float32)
+    edge[..., 1] = 1.0
+    edge[0, 0, 0] = (1.0, 0.0, 0.0)                                        # the peak in the corner patch
+    fine = keypoints_from_keys(torch.tensor(edge), ref, subpatch=True)[0, 0].numpy()
+    assert np.allclose(fine, [-1 + 1 / N, -1 + 1 / N])                     # no neighbour outside: no offset
