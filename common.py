@@ -3895,6 +3895,41 @@ def is_ablation(method: str) -> bool:
     return method.startswith(("cls", "dvk-mlp-M"))
 
 
+# The paper's success (%) for the two methods the comparison asks about first (Tables I-II: 3
+# seeds x 50 rollouts, 60 human demos per training object, 600 epochs), shown beside ours. inter: per object; intra:
+# per held-out mug, (its fold's training average, the held-out mug); "train"/"test": the averages.
+_PAPER_INTER = ("Mug D", "Pan", "Screwdriver", "Mug A", "Mug B", "Mug C", "Teapot", "Pitcher", "Coffee", "Kidcup",
+                "Hammer", "Spatula", "Magnifying Glass", "Hair Straightener", "Spoonrest", "DustPan", "Basket",
+                "Bell", "C-Clamp", "Honeydip", "Shoe1", "Shoe2", "Rattle", "Lion Toy")
+PAPER_RESULTS = {
+    "inter": {
+        "dvk-mlp": dict(zip(_PAPER_INTER, (52.0, 83.3, 91.3, 47.3, 30.0, 24.7, 14.0, 8.0, 8.7, 10.0, 50.7, 58.7, 28.7,
+                                           50.0, 51.3, 32.0, 16.0, 30.0, 5.3, 2.7, 30.0, 28.0, 45.3, 20.7)), train=75.6, test=28.2),
+        "scratch-mlp": dict(zip(_PAPER_INTER, (43.3, 69.3, 87.3, 20.0, 32.0, 40.7, 5.3, 10.7, 8.0, 6.0, 58.7, 72.7, 14.0,
+                                               55.3, 38.0, 18.7, 16.0, 22.0, 20.7, 2.7, 24.0, 17.3, 24.0, 16.0)), train=66.7, test=24.9)},
+    "intra": {
+        "dvk-mlp": {"Mug D": (56.9, 63.3), "Mug C": (62.0, 46.7), "Mug A": (61.8, 44.0), "Mug B": (61.8, 28.7),
+                    "train": 60.6, "test": 45.7},
+        "scratch-mlp": {"Mug D": (44.4, 47.3), "Mug C": (51.3, 40.0), "Mug A": (53.6, 14.0), "Mug B": (48.4, 23.3),
+                        "train": 49.4, "test": 31.2}},
+}
+
+
+def paper_cell(bench: str, method: str, role: str, name: str | None, group: str = "") -> str:
+    """The paper's number for a row of our table ('-' where it has none); intra train rows carry
+    their fold's training average (the paper reports no per-mug training success)."""
+    table = PAPER_RESULTS.get(bench, {}).get(method, {})
+    if name is None:
+        v = table.get(role)
+    elif bench == "intra":
+        fold = int(group[4:]) if group.startswith("fold") and group[4:].isdigit() else None
+        pair = table.get(INTRA_FOLDS[fold]["test"][0]) if fold is not None and fold < len(INTRA_FOLDS) else None
+        v = None if pair is None else f"{pair[0]:.1f} (fold avg.)" if role == "train" else pair[1]
+    else:
+        v = table.get(name)
+    return "-" if v is None else v if isinstance(v, str) else f"{v:.1f}"
+
+
 def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     """Paper Tables I-II (all methods side by side, highest **bold**, second *italic*), Table III
     (ablations as differences to DVK), Fig. 4 (per-method deltas) and Fig. 5 (box plot)."""
@@ -3902,10 +3937,11 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     if not runs:
         return
     methods = list(runs)
-    rows = {}                                         # key -> (role, label, folder, {method: rates|None})
+    paper = [m for m in methods if m in PAPER_RESULTS.get(bench, {})]       # the paper's column beside ours
+    rows = {}                                         # key -> (role, label, folder, {method: rates|None}, name, group)
     for m, r in runs.items():
         for key, e in r["objects"].items():
-            row = rows.setdefault(key, (e["role"], object_label(e), e["folder"], {}))
+            row = rows.setdefault(key, (e["role"], object_label(e), e["folder"], {}, e["name"], e["group"]))
             row[3][m] = None if "missing" in e else "incomplete" if "incomplete" in e else rate_of(e)
     avgs = {m: role_averages(r) for m, r in runs.items()}
 
@@ -3925,15 +3961,19 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
 
     lines = [f"# {bench} benchmark: all methods", "",
              "Success rate (%), mean ± std over seeds (lifts/rollouts pooled over seeds, 95% Wilson interval in %); per method its own rollouts/seeds (listed below). "
-             "Per row the highest mean is **bold**, the second highest *italic*.", "",
-             "| Split | Object | " + " | ".join(method_label(m) for m in methods) + " | Expert ceiling |",
-             "|---|---|" + "---|" * (len(methods) + 1)]
+             "Per row the highest mean is **bold**, the second highest *italic*. Paper: its Tables I-II (3 seeds x 50 "
+             "rollouts, 60 human demos per training object, 600 epochs; no per-object counts, so no intervals).", "",
+             "| Split | Object | " + " | ".join(method_label(m) for m in methods) + " | Expert ceiling |"
+             + "".join(f" Paper {method_label(m)} |" for m in paper),
+             "|---|---|" + "---|" * (len(methods) + 1 + len(paper))]
     for role, label in (("train", "Train"), ("test", "Test")):
-        for key, (r_, name, folder, values) in sorted(rows.items(), key=lambda kv: kv[0].split("/")[0]):
+        for key, (r_, name, folder, values, obj, group) in sorted(rows.items(), key=lambda kv: kv[0].split("/")[0]):
             if r_ == role:
-                lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |")
+                lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |"
+                             + "".join(f" {paper_cell(bench, m, role, obj, group)} |" for m in paper))
     for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
-        lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role, "n/a") for m, a in avgs.items()})) + " | |")
+        lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role, "n/a") for m, a in avgs.items()})) + " | |"
+                     + "".join(f" {paper_cell(bench, m, role, None)} |" for m in paper))
     lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}, "
                      f"horizon {r['horizon']}" for m, r in runs.items()]
     write_markdown(out / f"{bench}_comparison.md", lines)

@@ -179,3 +179,24 @@ def test_unknown_method_is_one_clear_line(tmp_path):
     r = run("05_evaluate.py", "--preset", "tiny", "--runs", tmp_path, "--results", tmp_path, "--methods", "scratch-mpl",
             ok=False)
     one_line_error(r, "'scratch-mpl'")
+
+
+def test_comparison_puts_the_papers_numbers_beside_ours(tmp_path):
+    """Tables I-II's DVK-MLP and Scratch-MLP numbers, per object, per intra fold and averaged."""
+    for bench, objs in (("inter", [("inter", "train", "Mug D"), ("inter", "test", "Hammer")]),
+                        ("intra", [("fold0", "train", "Mug B"), ("fold0", "test", "Mug A")])):
+        for method in ("dvk-mlp", "scratch-mlp", "cls-mlp"):
+            entries = {f"{g}/{n}": dict(name=n, folder=n, group=g, role=role,
+                                        seeds={"0": [dict(success=k < 3, steps=1) for k in range(10)]})
+                       for g, role, n in objs}
+            C.save_json_atomic(tmp_path / f"{bench}_{method}.json", dict(benchmark=bench, method=method, preset="cpu",
+                                                                          rollouts=10, horizon=200, seeds=[0], objects=entries))
+        C.write_comparison(tmp_path, bench, {})
+    inter = (tmp_path / "inter_comparison.md").read_text()
+    assert "| Expert ceiling | Paper DVK-MLP | Paper Scratch-MLP |" in inter          # no paper column for [CLS]-MLP
+    assert inter.count(" | 52.0 | 43.3 |") == 1 and " | 50.7 | 58.7 |" in inter          # Mug D; Hammer
+    assert " | | 75.6 | 66.7 |" in inter and " | | 28.2 | 24.9 |" in inter               # the averages
+    intra = (tmp_path / "intra_comparison.md").read_text()
+    # fold 0 holds out Mug A: the paper's (B, C, D) fold trains at 61.8 / 53.6, and Mug A lifts 44.0 / 14.0
+    assert " | 61.8 (fold avg.) | 53.6 (fold avg.) |" in intra and " | 44.0 | 14.0 |" in intra
+    assert " | | 45.7 | 31.2 |" in intra
