@@ -76,8 +76,6 @@ def census(args, names) -> None:
     segmentation of the policy camera, every 5th step): the scripted expert's episodes on the
     training objects (the states the demos visit) and the DVK policy's rollouts on unseen objects.
     Writes <results>/keypoint_census.json, .md and .png (paper Fig. 3 with a legend)."""
-    import matplotlib.pyplot as plt
-
     refs = C.load_npz(args.out, "python 03_cluster_references.py")
     vit = C.ViTStateEncoder("dvk", str(refs["backbone"]), refs["reference_features"], int(refs["image_size"]))
     with np.load(args.demos / f"{C.folder_name(names[0])}.npz") as d:
@@ -97,41 +95,11 @@ def census(args, names) -> None:
                 e.close()
             counts += probe.counts
             examples.setdefault(label, probe.example)
-        table[label] = dict(counts=counts.tolist(), share={c: float(v) for c, v in zip(C.SEG_CLASSES, counts.sum(0) / counts.sum())},
-                            references_mostly_on={c: int(v) for c, v in zip(C.SEG_CLASSES, np.bincount(
-                                counts.argmax(1), minlength=len(C.SEG_CLASSES)))})
+        table[label] = C.census_summary(counts)
         print(f"{label}: " + ", ".join(f"{c} {100 * v:.1f}%" for c, v in table[label]["share"].items()))
-    out = C.ensure_writable_dir(args.results)
-    C.save_json_atomic(out / "keypoint_census.json", dict(references=str(args.out), rollouts=args.census_rollouts,
-                                                          objects={k: [n for n, _ in v] for k, v in sets.items()}, sets=table))
-    lines = ["| keypoints of | " + " | ".join(C.SEG_CLASSES) + " | references mostly on robot or background |",
-             "|---|" + "---|" * (len(C.SEG_CLASSES) + 1)]
-    lines += [f"| {k} | " + " | ".join(f"{100 * v:.1f}%" for v in t["share"].values()) +
-              f" | {t['references_mostly_on']['robot'] + t['references_mostly_on']['background']} of {len(t['counts'])} |"
-              for k, t in table.items()]
-    C.write_atomic(out / "keypoint_census.md", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
-    colours = plt.cm.tab10(np.arange(len(C.SEG_CLASSES)))
-    fig, axes = plt.subplots(len(table), 2, figsize=(10, 3.2 * len(table)), squeeze=False,
-                             gridspec_kw=dict(width_ratios=(1, 2.2)))
-    for r, (label, t) in enumerate(table.items()):
-        frame, kp, on = examples[label] or (np.zeros((size, size, 3), np.uint8), np.zeros((0, 2)), np.zeros(0, int))
-        px = (kp + 1) / 2 * size
-        axes[r, 0].imshow(frame)
-        axes[r, 0].scatter(px[:, 0], px[:, 1], s=24, c=colours[on], edgecolors="black", linewidths=0.5)
-        axes[r, 0].set_title(label, fontsize=8)
-        axes[r, 0].axis("off")
-        share = np.array(t["counts"], float) / np.maximum(np.array(t["counts"]).sum(1, keepdims=True), 1)   # m x 5
-        left = np.zeros(len(share))
-        for c, name in enumerate(C.SEG_CLASSES):
-            axes[r, 1].bar(np.arange(len(share)), share[:, c], bottom=left, color=colours[c], label=name, width=0.9)
-            left += share[:, c]
-        axes[r, 1].set_xlabel("reference k (most voted first)")
-        axes[r, 1].set_ylabel("share of its keypoints")
-        axes[r, 1].set_title(f"{label}: where each reference's keypoint lands", fontsize=8)
-    axes[0, 1].legend(fontsize=7, ncol=5, loc="lower center", bbox_to_anchor=(0.5, 1.08))
-    fig.tight_layout()
-    C.save_figure_atomic(fig, out / "keypoint_census.png")
-    print("\n".join(lines) + f"\nwrote {out / 'keypoint_census.json'}, .md and .png")
+    C.write_census(C.ensure_writable_dir(args.results), table, examples, size,
+                   dict(references=str(args.out), rollouts=args.census_rollouts,
+                        objects={k: [n for n, _ in v] for k, v in sets.items()}))
 
 
 def load_features(name: str, folder: str, features_dir: Path, preset: str) -> dict:

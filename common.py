@@ -3201,6 +3201,51 @@ class KeypointCensus:
         return a, kp
 
 
+def census_summary(counts: np.ndarray) -> dict:
+    """counts m x SEG_CLASSES (KeypointCensus.counts) -> the share of keypoints per class and how
+    many references land mostly on each class."""
+    counts = np.asarray(counts)
+    return dict(counts=counts.tolist(), share={c: float(v) for c, v in zip(SEG_CLASSES, counts.sum(0) / max(counts.sum(), 1))},
+                references_mostly_on={c: int(v) for c, v in zip(SEG_CLASSES, np.bincount(counts.argmax(1), minlength=len(SEG_CLASSES)))})
+
+
+def write_census(out: Path, table: dict, examples: dict, size: int, meta: dict) -> None:
+    """03 --census's outputs: keypoint_census.json (meta + every set's counts), .md (share per
+    class) and .png (an example frame with its keypoints coloured by class, and per reference the
+    share of its keypoints on each class: the paper's Fig. 3 with a legend)."""
+    import matplotlib.pyplot as plt
+
+    save_json_atomic(out / "keypoint_census.json", dict(**meta, sets=table))
+    lines = ["| keypoints of | " + " | ".join(SEG_CLASSES) + " | references mostly on robot or background |",
+             "|---|" + "---|" * (len(SEG_CLASSES) + 1)]
+    lines += [f"| {k} | " + " | ".join(f"{100 * v:.1f}%" for v in t["share"].values()) +
+              f" | {t['references_mostly_on']['robot'] + t['references_mostly_on']['background']} of {len(t['counts'])} |"
+              for k, t in table.items()]
+    write_markdown(out / "keypoint_census.md", lines)
+    colours = plt.cm.tab10(np.arange(len(SEG_CLASSES)))
+    fig, axes = plt.subplots(len(table), 2, figsize=(10, 3.2 * len(table)), squeeze=False,
+                             gridspec_kw=dict(width_ratios=(1, 2.2)))
+    for r, (label, t) in enumerate(table.items()):
+        frame, kp, on = examples.get(label) or (np.zeros((size, size, 3), np.uint8), np.zeros((0, 2)), np.zeros(0, int))
+        px = (kp + 1) / 2 * size
+        axes[r, 0].imshow(frame)
+        axes[r, 0].scatter(px[:, 0], px[:, 1], s=24, c=colours[on], edgecolors="black", linewidths=0.5)
+        axes[r, 0].set_title(label, fontsize=8)
+        axes[r, 0].axis("off")
+        share = np.array(t["counts"], float) / np.maximum(np.array(t["counts"]).sum(1, keepdims=True), 1)   # m x 5
+        left = np.zeros(len(share))
+        for c, name in enumerate(SEG_CLASSES):
+            axes[r, 1].bar(np.arange(len(share)), share[:, c], bottom=left, color=colours[c], label=name, width=0.9)
+            left += share[:, c]
+        axes[r, 1].set_xlabel("reference k (most voted first)")
+        axes[r, 1].set_ylabel("share of its keypoints")
+        axes[r, 1].set_title(f"{label}: where each reference's keypoint lands", fontsize=8)
+    axes[0, 1].legend(fontsize=7, ncol=5, loc="lower center", bbox_to_anchor=(0.5, 1.08))
+    fig.tight_layout()
+    save_figure_atomic(fig, out / "keypoint_census.png")
+    print("\n".join(lines) + f"\nwrote {out / 'keypoint_census.json'}, .md and .png")
+
+
 # --- environments in worker processes (05_evaluate.py --workers) -------------------------------
 #
 # In process, the lockstep loop steps its E envs one after another while the ViT waits. An

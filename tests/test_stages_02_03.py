@@ -106,6 +106,23 @@ def test_figures_are_drawn(chain):
     assert kp.shape[1] > 2.5 * kp.shape[0] / 2                             # 2 objects x 4 frames
 
 
+def test_census_tallies_every_keypoint_of_the_expert_episodes(chain, tmp_path):
+    """03 --census (issue 11): each of the m keypoints of every 5th frame of the expert's episodes
+    is counted on one segmentation class; the report's shares sum to one and some land on the object."""
+    feats = chain["features"]
+    run_script("03_cluster_references.py", "--preset", "tiny", "--census", "--features", feats, "--demos",
+               chain["demos"], "--out", feats / "references.npz", "--census-rollouts", 1, "--results", tmp_path)
+    report = C.load_json(tmp_path / "keypoint_census.json", "03 --census")
+    m = len(np.load(feats / "references.npz")["reference_features"])
+    counts = np.array(report["sets"]["expert, training objects"]["counts"])   # m x 5
+    assert counts.shape == (m, len(C.SEG_CLASSES)) and counts.sum() > 0
+    assert len(set(counts.sum(1))) == 1                                      # every reference counted on every frame
+    share = report["sets"]["expert, training objects"]["share"]
+    assert abs(sum(share.values()) - 1) < 1e-9 and share["object"] > 0
+    assert "| expert, training objects |" in (tmp_path / "keypoint_census.md").read_text()
+    assert np.asarray(Image.open(tmp_path / "keypoint_census.png").convert("RGB")).std() > 20
+
+
 # --- bad input: one line, exit 2 -------------------------------------------------------------
 
 def test_02_demos_missing(tmp_path):
