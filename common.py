@@ -988,7 +988,6 @@ START_EEF = (-0.20, 0.0, 1.13)  # gripper start: behind the object and above the
 CAMERAS = {"front": ((0.42, 0.14, 1.18), (0.0, 0.0, TABLE_TOP_Z + 0.13), 45.0),
            "side": ((0.0, 0.45, 1.27), (-0.05, 0.0, TABLE_TOP_Z + 0.10), 40.0)}
 DEFAULT_CAMERA = "front"
-CAMERA_POS, CAMERA_TARGET, CAMERA_FOVY = CAMERAS[DEFAULT_CAMERA]
 
 
 def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
