@@ -22,6 +22,7 @@ Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objec
     python 05_evaluate.py --methods state-mlp --no-test --rollouts 20  # BC's upper bound on the training objects
     python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
     python 05_evaluate.py --preset cpu --envs 8 --workers --pipeline  # envs in 8 processes, stepping in parallel
+    python 05_evaluate.py --preset cpu --rollouts 20 --train-rollouts 10  # issue 12: 20 per test object, 10 per training one
     python 05_evaluate.py --preset cpu --shard 2/4                  # the 2nd of 4 disjoint parts of the rollouts
     python 05_evaluate.py --preset cpu --merge                      # the tables from the parts so far, nothing run
 
@@ -57,6 +58,8 @@ def parse_args():
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3], help="intra: which folds")
     p.add_argument("--objects", nargs="+", help="test objects (inter) or, with --expert, the objects to roll out")
     p.add_argument("--rollouts", type=int, help="R: rollouts per object and seed, yaws evenly over 360 deg")
+    p.add_argument("--train-rollouts", type=int, help="rollouts per training object and seed (default: R); must "
+                   "divide R: every (R / this)-th of the R yaws, so a later run with all R reuses them")
     p.add_argument("--horizon", type=int, help="steps per rollout (default: the preset's; the task's is 200)")
     p.add_argument("--seeds", type=int, nargs="+", help="training seeds to evaluate (one policy each)")
     p.add_argument("--envs", type=int, default=4, help="E: environments stepped in lockstep (one ViT call per step)")
@@ -187,7 +190,8 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     stem = bench if args.expert else f"{bench}_{method}"
     json_path = out / f"{stem}.json"
     header = dict(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
-                  rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"])
+                  rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
+                  **({"train_rollouts": cfg["train_rollouts"]} if cfg["train_rollouts"] != cfg["rollouts"] else {}))
     config = {k: cfg[k] for k in ("rollouts", "horizon")}
 
     # 2. the plan: groups (folds), their policies and objects; unknown names fail here (--merge: none)
@@ -207,7 +211,9 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     strips = C.ensure_writable_dir(out / stem)
     part = C.ShardPart(json_path, args.shard, header, fresh=args.force) if plan else None
     present = [key for key, info, _ in plan if "missing" not in info]
-    mine = [u for _, u in C.shard_of(C.rollout_units(present, cfg["seeds"], cfg["rollouts"]), args.shard)]
+    stride = C.rollout_stride(cfg["rollouts"], cfg["train_rollouts"])
+    strides = {key: stride for key, info, _ in plan if info["role"] == "train"}
+    mine = [u for _, u in C.shard_of(C.rollout_units(present, cfg["seeds"], cfg["rollouts"], strides), args.shard)]
 
     # 3. per object: this shard's rollouts not yet done, merged into the results after each object
     for key, info, policies in plan:
@@ -246,6 +252,8 @@ def main():
     for k in ("rollouts", "horizon", "seeds"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
+    cfg["train_rollouts"] = args.train_rollouts or cfg["rollouts"]
+    C.rollout_stride(cfg["rollouts"], cfg["train_rollouts"])     # R_train must divide R: fails here, before any work
     if args.expert:
         cfg["seeds"] = [0]
     if args.pipeline and not args.workers:

@@ -3729,9 +3729,23 @@ def yaw_index(yaw_deg: float, n: int) -> int:
     return int(round(yaw_deg * n / 360.0)) % n
 
 
-def rollout_units(objects: list[str], seeds: list[int], n: int) -> list[tuple[str, int, int]]:
-    """Every rollout of a method's evaluation in a fixed order: (object key, seed, yaw index)."""
-    return [(key, s, j) for key in objects for s in seeds for j in range(n)]
+def rollout_units(objects: list[str], seeds: list[int], n: int,
+                  strides: dict | None = None) -> list[tuple[str, int, int]]:
+    """Every rollout of a method's evaluation in a fixed order: (object key, seed, yaw index j of
+    even_yaws(n)). strides {key: k}: that object runs every k-th yaw only (fewer rollouts on the
+    training objects, on yaws that a later run with all n reuses)."""
+    strides = strides or {}
+    return [(key, s, j) for key in objects for s in seeds for j in range(0, n, strides.get(key, 1))]
+
+
+def rollout_stride(n: int, n_train: int | None) -> int:
+    """The yaw stride that gives n_train of the n evenly spaced yaws (05 --train-rollouts)."""
+    if n_train is None or n_train == n:
+        return 1
+    if n_train < 1 or n_train > n or n % n_train:
+        raise DVKError(f"--train-rollouts {n_train} must divide --rollouts {n} (the training yaws are every "
+                       f"(R / it)-th test yaw), e.g. --rollouts 20 --train-rollouts 10")
+    return n // n_train
 
 
 def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> dict:
@@ -3801,18 +3815,21 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
         done = finished_rollouts(json_path, config, with_json=same)
         seeds = sorted(set(header["seeds"]) | {s for _, s, _ in done})   # no seed's rollouts are dropped
         header = {**header, "seeds": seeds}
-        n_all = header["rollouts"] * len(seeds)
+        n, train_stride = header["rollouts"], rollout_stride(header["rollouts"], header.get("train_rollouts"))
         for key, e in objects.items():
             if "missing" in e:
                 continue
-            e["seeds"] = {str(s): [done[key, s, j] for j in range(header["rollouts"]) if (key, s, j) in done]
-                          for s in seeds}
+            e["seeds"] = {str(s): [done[key, s, j] for j in range(n) if (key, s, j) in done] for s in seeds}
+            stride = train_stride if e.get("role") == "train" else 1     # more than asked (an earlier run) is kept
+            todo = sum((key, s, j) not in done for s in seeds for j in range(0, n, stride))
             k = sum(len(v) for v in e["seeds"].values())
-            if k < n_all:
-                e["incomplete"] = f"{k} of {n_all} rollouts"
+            if todo:
+                e["incomplete"] = f"{k} of {k + todo} rollouts"
             if key in timing:
                 e["timing"] = merge_timing(timing[key])
         results = {**(old if same else {}), **extra, **header, "objects": objects}
+        if "train_rollouts" not in header:                  # this run evaluates all R on the training objects
+            results.pop("train_rollouts", None)
         save_json_atomic(json_path, results)
     return results
 
@@ -3900,11 +3917,19 @@ def write_markdown(path: Path, lines: list) -> None:
     write_atomic(path, lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
 
 
+def ordinal(k: int) -> str:
+    return f"{k}{'th' if 10 <= k % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(k % 10, 'th')}"
+
+
 def write_table(path: Path, results: dict, ceiling: dict) -> None:
     """Markdown in the paper's format (Tables I-II): Train rows, Test rows, Train Avg., OOD Avg."""
     col = "Scripted expert" if results["benchmark"] == "expert" else method_label(results["method"])
     lines = [f"# {results['benchmark']} benchmark: {col}, preset {results['preset']}", "",
-             f"Success rate (%) over {results['rollouts']} rollouts per object and seed (yaw swept over 360°), "
+             f"Success rate (%) over {results['rollouts']} rollouts per object and seed (yaw swept over 360°"
+             + (f"; {results['train_rollouts']} on the training objects, every "
+                f"{ordinal(results['rollouts'] // results['train_rollouts'])} of those yaws, more where an earlier run "
+                "did them"
+                if results.get("train_rollouts", results["rollouts"]) != results["rollouts"] else "") + "), "
              f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}; in brackets the lifts over all "
              f"rollouts and their 95% Wilson interval (%). "
              f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",

@@ -29,6 +29,32 @@ def test_shards_are_disjoint_and_cover_the_work():
     assert [C.yaw_index(y, 7) for y in C.even_yaws(7)] == list(range(7))
 
 
+def test_train_rollouts_are_every_kth_test_yaw_and_complete_the_table(tmp_path):
+    """05 --rollouts 4 --train-rollouts 2: the training object runs yaws 0 and 180 of the test
+    object's 0, 90, 180, 270; the merge calls it complete with those two (and keeps more where an
+    earlier run did them), while the test object with two is still incomplete."""
+    units = C.rollout_units(["train", "test"], [0], 4, {"train": C.rollout_stride(4, 2)})
+    assert units == [("train", 0, 0), ("train", 0, 2), ("test", 0, 0), ("test", 0, 1), ("test", 0, 2), ("test", 0, 3)]
+    assert C.rollout_stride(20, 10) == 2 and C.rollout_stride(20, None) == 1 == C.rollout_stride(20, 20)
+    for bad in (3, 0, 5):
+        with pytest.raises(C.DVKError, match="must divide --rollouts 4"):
+            C.rollout_stride(4, bad)
+    header = dict(benchmark="intra", method="dvk-mlp", preset="cpu", rollouts=4, horizon=200, seeds=[0, 1],
+                  train_rollouts=2)
+    plan = {k: dict(name=k, folder=k, group="fold0", role=k) for k in ("train", "test")}
+    part = C.ShardPart(tmp_path / "intra_dvk-mlp.json", (1, 1), header, fresh=True)
+    yaws = C.even_yaws(4)
+    part.add("train", plan["train"], 0, [dict(yaw_deg=y, success=True, steps=50) for y in yaws])  # all 4 (earlier run)
+    part.add("train", plan["train"], 1, [dict(yaw_deg=yaws[j], success=j == 0, steps=60) for j in (0, 2)])
+    part.add("test", plan["test"], 0, [dict(yaw_deg=yaws[j], success=False, steps=200) for j in (0, 2)])
+    got = C.merge_results(tmp_path / "intra_dvk-mlp.json", header, plan)["objects"]
+    assert "incomplete" not in got["train"] and [len(got["train"]["seeds"][s]) for s in "01"] == [4, 2]
+    assert C.rate_of(got["train"]).k == 5 and C.rate_of(got["train"]).n == 6
+    assert got["test"]["incomplete"] == "2 of 8 rollouts"
+    C.write_table(tmp_path / "t.md", C.merge_results(tmp_path / "intra_dvk-mlp.json", header, plan), {})
+    assert "2 on the training objects, every 2nd of those yaws" in (tmp_path / "t.md").read_text()
+
+
 def test_same_seed_demos_are_byte_identical_sharded_and_resumed(chain, tmp_path):
     """01 again with the same seed, in two pieces: shard 2/2 (the screwdriver alone) stopped after
     one episode, then the whole preset, which finishes the screwdriver from its saved episode. Both
