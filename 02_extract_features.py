@@ -71,7 +71,7 @@ def is_finished(path: Path, backbone: str, image_size: int, frames: int, camera:
     try:
         with np.load(path, allow_pickle=False) as f:
             made = (str(f["backbone"]), int(f["image_size"]), int(f["frames"]),
-                    str(f["camera"]) if "camera" in f.files else C.DEFAULT_CAMERA)
+                    C.recorded_camera(f))
             if "cls" not in f.files:
                 print(f"{path} predates the [CLS]/GeM outputs; recomputing it")
                 return False

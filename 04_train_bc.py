@@ -169,10 +169,10 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
         raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
                          f"({made[2]}x{made[2]} grid) but {args.references} was clustered from {want[0]} at "
                          f"{want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
-    if len(demo["actions"]) != len(feat["keys"]) or str(feat.get("camera", C.DEFAULT_CAMERA)) != C.camera_view(demo):
+    if len(demo["actions"]) != len(feat["keys"]) or C.recorded_camera(feat) != C.camera_view(demo):
         redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
         raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames ({C.camera_view(demo)} camera) but "
-                         f"{len(feat['keys'])} feature frames ({feat.get('camera', C.DEFAULT_CAMERA)} camera); rerun {redo}")
+                         f"{len(feat['keys'])} feature frames ({C.recorded_camera(feat)} camera); rerun {redo}")
     args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
     return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
 

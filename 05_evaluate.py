@@ -142,7 +142,7 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
     Returns the recorded first rollout (seed 0's yaw 0, keypoints drawn) or None."""
     meta0 = next(iter(policies.values()))[1] if policies else None
     size = meta0["camera_image_size"] if meta0 else 96
-    camera = meta0.get("camera", C.DEFAULT_CAMERA) if meta0 else C.DEFAULT_CAMERA       # the demos' camera
+    camera = C.recorded_camera(meta0) if meta0 else C.DEFAULT_CAMERA       # the demos' camera
     n_env = max(1, min(args.envs, max(sum(s == t for t, _ in todo) for s, _ in todo)))
     render = not args.expert and not (meta0 and meta0["encoder"] in C.PRIVILEGED_STATES)    # state-mlp: no camera
     envs = (C.start_env_workers(folder, size, n_env, render=render, camera=camera) if args.workers

@@ -1014,6 +1014,12 @@ def camera_spec(view: str = DEFAULT_CAMERA) -> dict:
     return dict(name=CAMERA_NAME, view=view, pos=list(pos), target=list(target), fovy=fovy)
 
 
+def recorded_camera(d) -> str:
+    """The CAMERAS view a features file (dict or open .npz) or a policy's meta records (02 copies
+    the demos' view, 04 the features'); files from before --camera are the front camera's."""
+    return str(d["camera"]) if "camera" in d else DEFAULT_CAMERA
+
+
 def camera_view(demo: dict) -> str:
     """The CAMERAS view a demos dict was recorded with (its `camera` field; files from before
     --camera, or without the field, were taken with the front camera)."""

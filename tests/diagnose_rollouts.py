@@ -44,7 +44,7 @@ def main():
     model, meta = C.load_policy(args.policy, "04_train_bc.py")
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
     for name in args.objects:
-        env = C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=meta.get("camera", C.DEFAULT_CAMERA))
+        env = C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta))
         expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
         policy = C.make_live_policy(model, meta)
         for yaw in C.even_yaws(args.rollouts):
