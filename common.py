@@ -4049,8 +4049,19 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
         lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role, "n/a") for m, a in avgs.items()})) + " | |"
                      + "".join(f" {paper_cell(bench, m, role, None)} |" for m in paper))
-    lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}, "
-                     f"horizon {r['horizon']}" for m, r in runs.items()]
+    lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}"
+                     + (f" ({r['train_rollouts']} on a training object)" if "train_rollouts" in r else "")
+                     + f", horizon {r['horizon']}" for m, r in runs.items()]
+    if "dvk-mlp" in avgs and len(methods) > 1:        # the question: is a gap outside the intervals?
+        lines += ["", "Each method minus DVK-MLP on the pooled lifts, percentage points with Newcombe's 95% interval "
+                  "(a gap is a lead only where its interval excludes 0):", ""]
+        for m in methods[1:]:
+            parts = []
+            for role, label in (("train", "train"), ("test", "out-of-distribution")):
+                d, lo, hi = delta_interval(avgs[m].get(role), avgs["dvk-mlp"].get(role))
+                if not np.isnan(d):
+                    parts.append(f"{label} {d:+.1f} [{lo:+.1f}, {hi:+.1f}]" + (" (excludes 0)" if lo > 0 or hi < 0 else ""))
+            lines.append(f"- {method_label(m)} minus DVK-MLP: {', '.join(parts) or 'nothing to compare yet'}")
     write_markdown(out / f"{bench}_comparison.md", lines)
     write_ablation_table(out)
     if "dvk-mlp" in avgs and len(methods) > 1:

@@ -156,6 +156,13 @@ def test_comparison_marks_best_and_second_and_ablations_are_differences(tmp_path
     assert rows["Train Avg."] == ["*60.0 (6/10, 31-83)*", "50.0 (5/10, 24-76)", "**80.0 (8/10, 49-94)**"]
     assert rows["Out-Of-Distribution Avg."] == ["**40.0 (8/20, 22-61)**", "*30.0 (6/20, 15-52)*", "20.0 (4/20, 8-42)"]
     assert "| [CLS]-MLP | -10.0 | -10.0 |" in (tmp_path / "ablation.md").read_text()
+    # the gaps with Newcombe's interval (Wilson 8/10: 49-94, 6/10: 31-83 -> +20 [-18.7, +52.1]): no lead
+    text = (tmp_path / "inter_comparison.md").read_text()
+    assert "- Scratch-MLP minus DVK-MLP: train +20.0 [-18.7, +52.1], out-of-distribution -20.0 [-44.5, +8.2]\n" in text
+    far = tmp_path / "far"                    # 10/10 against 0/10 on the training object: a lead
+    fake_results(far, "dvk-mlp", [1.0], [0.4]), fake_results(far, "scratch-mlp", [0.0], [0.4])
+    C.write_comparison(far, "inter", {})
+    assert "train -100.0 [-100.0, -60.7] (excludes 0), out-of-distribution +0.0 [" in (far / "inter_comparison.md").read_text()
     assert (tmp_path / "inter_delta.png").exists() and (tmp_path / "inter_box_all.png").exists()
 
 
