@@ -3820,6 +3820,8 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
                 objects[key].pop("missing", None)
         done = finished_rollouts(json_path, config, with_json=same)
         seeds = sorted(set(header["seeds"]) | {s for _, s, _ in done})   # no seed's rollouts are dropped
+        asked = {key for key, info in plan.items() if "missing" not in info}   # this run's objects: header's seeds
+        asked_seeds = set(header["seeds"])
         header = {**header, "seeds": seeds}
         n, train_stride = header["rollouts"], rollout_stride(header["rollouts"], header.get("train_rollouts"))
         for key, e in objects.items():
@@ -3827,7 +3829,9 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
                 continue
             e["seeds"] = {str(s): [done[key, s, j] for j in range(n) if (key, s, j) in done] for s in seeds}
             stride = train_stride if e.get("role") == "train" else 1     # more than asked (an earlier run) is kept
-            todo = sum((key, s, j) not in done for s in seeds for j in range(0, n, stride))
+            # complete: every seed this run asks of it and every seed it has begun, all their yaws
+            need = (asked_seeds if key in asked else set()) | {int(s) for s, x in e["seeds"].items() if x}
+            todo = sum((key, s, j) not in done for s in need for j in range(0, n, stride))
             k = sum(len(v) for v in e["seeds"].values())
             if todo:
                 e["incomplete"] = f"{k} of {k + todo} rollouts"
@@ -3907,11 +3911,15 @@ def result_cell(e: dict) -> str:
 
 def role_averages(results: dict) -> dict:
     """{role: Rate} of one method: per-seed mean over that role's counted objects, lifts pooled."""
-    per = {}
+    per, seed_sets = {}, {}
     for e in results["objects"].values():
         if counted(e):
             per.setdefault(e["role"], []).append(rate_of(e))
-    return {r: Rate(np.mean([x.seeds for x in v], axis=0), sum(x.k for x in v), sum(x.n for x in v))
+            seed_sets.setdefault(e["role"], set()).add(tuple(s for s, x in e["seeds"].items() if x))
+    # objects evaluated with different seeds (intra: fold 0 with 3, the others with 1 so far): the
+    # mean of the objects' means, no std over seeds (the seeds do not line up)
+    return {r: Rate(np.mean([x.seeds for x in v], axis=0) if len(seed_sets[r]) == 1
+                    else np.array([np.mean([x.mean for x in v])]), sum(x.k for x in v), sum(x.n for x in v))
             for r, v in per.items()}
 
 

@@ -55,6 +55,29 @@ def test_train_rollouts_are_every_kth_test_yaw_and_complete_the_table(tmp_path):
     assert "2 on the training objects, every 2nd of those yaws" in (tmp_path / "t.md").read_text()
 
 
+def test_folds_with_different_seeds_are_complete_and_averaged_by_object(tmp_path):
+    """Intra fold 0 evaluated with seeds 0-1 earlier, fold 1 now with seed 0 only: both folds'
+    mugs are complete (fold 1 is not waiting for a seed 1 nobody asked of it), and the average
+    is the mean of the mugs' means (the seeds do not line up, so no std), lifts pooled."""
+    json_path = tmp_path / "intra_dvk-mlp.json"
+    header = dict(benchmark="intra", method="dvk-mlp", preset="cpu", rollouts=2, horizon=200, seeds=[0, 1])
+    fold0 = {"fold0/a": dict(name="Mug A", folder="a", group="fold0", role="test")}
+    part = C.ShardPart(json_path, (1, 1), header, fresh=True)
+    for seed, wins in ((0, [True, True]), (1, [True, False])):
+        part.add("fold0/a", fold0["fold0/a"], seed, [dict(yaw_deg=y, success=w, steps=9) for y, w in zip((0.0, 180.0), wins)])
+    C.merge_results(json_path, header, fold0)
+    fold1 = {"fold1/b": dict(name="Mug B", folder="b", group="fold1", role="test")}
+    header1 = dict(header, seeds=[0])
+    part = C.ShardPart(json_path, (1, 1), header1, fresh=False)
+    part.add("fold1/b", fold1["fold1/b"], 0, [dict(yaw_deg=y, success=False, steps=200) for y in (0.0, 180.0)])
+    got = C.merge_results(json_path, header1, fold1)
+    assert not [k for k, e in got["objects"].items() if "incomplete" in e], got["objects"]
+    avg = C.role_averages(got)["test"]
+    assert (avg.k, avg.n) == (3, 6) and avg.mean == pytest.approx((0.75 + 0.0) / 2) and len(avg.seeds) == 1
+    header2 = dict(header, seeds=[0, 1])          # asking fold 1 for seeds 0 and 1: seed 1 is still to run
+    assert C.merge_results(json_path, header2, fold1)["objects"]["fold1/b"]["incomplete"] == "2 of 4 rollouts"
+
+
 def test_same_seed_demos_are_byte_identical_sharded_and_resumed(chain, tmp_path):
     """01 again with the same seed, in two pieces: shard 2/2 (the screwdriver alone) stopped after
     one episode, then the whole preset, which finishes the screwdriver from its saved episode. Both
