@@ -3953,7 +3953,8 @@ def write_table(path: Path, results: dict, ceiling: dict) -> None:
             if e["role"] == role:
                 lines.append(f"| {label} | {object_label(e)} | {result_cell(e)} | {ceiling_cell(e['folder'], ceiling)} |")
     n = {r: sum(e["role"] == r and counted(e) for e in results["objects"].values()) for r in ("train", "test")}
-    for role, avg in role_averages(results).items():
+    avgs = role_averages(results)
+    for role, avg in sorted(avgs.items(), key=lambda kv: kv[0] != "train"):       # Train Avg. first
         label = "Train Avg." if role == "train" else "Out-Of-Distribution Avg."
         lines.append(f"| {label} | ({n[role]} object{'s' if n[role] != 1 else ''}) | {fmt_cell(avg)} | |")
     missing = [e["name"] for e in results["objects"].values() if "missing" in e]
