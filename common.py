@@ -4062,15 +4062,17 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
                      + (f" ({r['train_rollouts']} on a training object)" if "train_rollouts" in r else "")
                      + f", horizon {r['horizon']}" for m, r in runs.items()]
     if "dvk-mlp" in avgs and len(methods) > 1:        # the question: is a gap outside the intervals?
-        lines += ["", "Each method minus DVK-MLP on the pooled lifts, percentage points with Newcombe's 95% interval "
-                  "(a gap is a lead only where its interval excludes 0):", ""]
+        lines += ["", "Each method minus DVK-MLP on the rollouts both ran (same objects, seeds and yaws; lifts pooled), "
+                  "percentage points with Newcombe's 95% interval (a gap is a lead only where its interval excludes 0):", ""]
         for m in methods[1:]:
             parts = []
             for role, label in (("train", "train"), ("test", "out-of-distribution")):
-                d, lo, hi = delta_interval(avgs[m].get(role), avgs["dvk-mlp"].get(role))
+                a, b = matched_rates(runs[m], runs["dvk-mlp"], role)
+                d, lo, hi = delta_interval(a, b)
                 if not np.isnan(d):
-                    parts.append(f"{label} {d:+.1f} [{lo:+.1f}, {hi:+.1f}]" + (" (excludes 0)" if lo > 0 or hi < 0 else ""))
-            lines.append(f"- {method_label(m)} minus DVK-MLP: {', '.join(parts) or 'nothing to compare yet'}")
+                    parts.append(f"{label} {a.k}/{a.n} against {b.k}/{b.n}: {d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+                                 + (" (excludes 0)" if lo > 0 or hi < 0 else ""))
+            lines.append(f"- {method_label(m)} minus DVK-MLP: {', '.join(parts) or 'no rollouts in common yet'}")
     write_markdown(out / f"{bench}_comparison.md", lines)
     write_ablation_table(out)
     if "dvk-mlp" in avgs and len(methods) > 1:
@@ -4098,6 +4100,24 @@ def write_ablation_table(out: Path) -> None:
     lines += [f"| {method_label(m)} | " + " | ".join(f"{d[c]:+.1f}" if c in d else "" for c in cols) + " |"
               for m, d in diffs.items()]
     write_markdown(out / "ablation.md", lines if diffs else lines[:2] + ["No ablation evaluated beside DVK-MLP yet."])
+
+
+def matched_rates(ra: dict, rb: dict, role: str) -> tuple[Rate | None, Rate | None]:
+    """Two methods' pooled lifts over the rollouts both ran on `role`'s counted objects: the same
+    object, seed and yaw (so a method with more seeds or folds evaluated is not compared on them)."""
+    wins = {"a": [], "b": []}
+    for key, ea in ra["objects"].items():
+        eb = rb["objects"].get(key)
+        if ea["role"] != role or eb is None or not (counted(ea) and counted(eb)):
+            continue
+        for seed, xs in ea["seeds"].items():
+            ya = {round(r["yaw_deg"], 3): r["success"] for r in xs}
+            yb = {round(r["yaw_deg"], 3): r["success"] for r in eb["seeds"].get(seed, [])}
+            for yaw in sorted(ya.keys() & yb.keys()):
+                wins["a"].append(ya[yaw]), wins["b"].append(yb[yaw])
+    if not wins["a"]:
+        return None, None
+    return tuple(Rate(np.array([np.mean(w)]), int(sum(w)), len(w)) for w in (wins["a"], wins["b"]))
 
 
 def delta_interval(a: Rate | None, b: Rate | None) -> tuple[float, float, float]:

@@ -140,7 +140,8 @@ def fake_results(out, method, train_rates, test_rates):
     for role, rates in (("train", train_rates), ("test", test_rates)):
         for i, r in enumerate(rates):
             objs[f"inter/{role}{i}"] = dict(name=f"{role} obj {i}", folder=f"{role}{i}", group="inter", role=role,
-                                            seeds={"0": [dict(success=k < 10 * r, steps=1) for k in range(10)]})
+                                            seeds={"0": [dict(yaw_deg=36.0 * k, success=k < 10 * r, steps=1)
+                                                         for k in range(10)]})
     C.save_json_atomic(out / f"inter_{method}.json", dict(benchmark="inter", method=method, preset="cpu", rollouts=10,
                                                           horizon=200, seeds=[0], objects=objs))
 
@@ -158,11 +159,20 @@ def test_comparison_marks_best_and_second_and_ablations_are_differences(tmp_path
     assert "| [CLS]-MLP | -10.0 | -10.0 |" in (tmp_path / "ablation.md").read_text()
     # the gaps with Newcombe's interval (Wilson 8/10: 49-94, 6/10: 31-83 -> +20 [-18.7, +52.1]): no lead
     text = (tmp_path / "inter_comparison.md").read_text()
-    assert "- Scratch-MLP minus DVK-MLP: train +20.0 [-18.7, +52.1], out-of-distribution -20.0 [-44.5, +8.2]\n" in text
+    assert "- Scratch-MLP minus DVK-MLP: train 8/10 against 6/10: +20.0 [-18.7, +52.1], out-of-distribution " \
+           "4/20 against 8/20: -20.0 [-44.5, +8.2]\n" in text
     far = tmp_path / "far"                    # 10/10 against 0/10 on the training object: a lead
     fake_results(far, "dvk-mlp", [1.0], [0.4]), fake_results(far, "scratch-mlp", [0.0], [0.4])
     C.write_comparison(far, "inter", {})
-    assert "train -100.0 [-100.0, -60.7] (excludes 0), out-of-distribution +0.0 [" in (far / "inter_comparison.md").read_text()
+    assert "train 0/10 against 10/10: -100.0 [-100.0, -60.7] (excludes 0), out-of-distribution 4/10 against 4/10: " \
+           "+0.0 [" in (far / "inter_comparison.md").read_text()
+    # only the rollouts both ran: DVK-MLP's second seed (all lifted) is left out of the gap
+    r = json.loads((far / "inter_dvk-mlp.json").read_text())
+    for e in r["objects"].values():
+        e["seeds"]["1"] = [dict(yaw_deg=36.0 * k, success=True, steps=1) for k in range(10)]
+    C.save_json_atomic(far / "inter_dvk-mlp.json", r)
+    C.write_comparison(far, "inter", {})
+    assert "out-of-distribution 4/10 against 4/10: +0.0 [" in (far / "inter_comparison.md").read_text()
     assert (tmp_path / "inter_delta.png").exists() and (tmp_path / "inter_box_all.png").exists()
 
 
@@ -194,7 +204,8 @@ def test_comparison_puts_the_papers_numbers_beside_ours(tmp_path):
                         ("intra", [("fold0", "train", "Mug B"), ("fold0", "test", "Mug A")])):
         for method in ("dvk-mlp", "scratch-mlp", "cls-mlp"):
             entries = {f"{g}/{n}": dict(name=n, folder=n, group=g, role=role,
-                                        seeds={"0": [dict(success=k < 3, steps=1) for k in range(10)]})
+                                        seeds={"0": [dict(yaw_deg=36.0 * k, success=k < 3, steps=1)
+                                                      for k in range(10)]})
                        for g, role, n in objs}
             C.save_json_atomic(tmp_path / f"{bench}_{method}.json", dict(benchmark=bench, method=method, preset="cpu",
                                                                           rollouts=10, horizon=200, seeds=[0], objects=entries))
