@@ -3778,7 +3778,18 @@ class ShardPart:
     [rollouts]}, timing}}}."""
 
     def __init__(self, json_path: Path, shard: tuple[int, int], header: dict, fresh: bool):
+        import fcntl
+
         self.path = ensure_writable_dir(parts_dir(json_path)) / f"shard{shard[0]}of{shard[1]}.json"
+        # one writer per part for the object's life: two runs of the same shard into the same
+        # results would each rewrite the file from their own rollouts and lose the other's
+        self._lock = open(self.path.with_suffix(".lock"), "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise DVKError(f"another 05_evaluate.py is writing {self.path} (the same --shard into the same "
+                           f"--results); give runs at the same time their own --shard i/n, then --merge") from None
         old = load_json(self.path, rerun_05(self.path)) if self.path.exists() and not fresh else {}
         same = all(old.get(k) == header[k] for k in ("rollouts", "horizon"))
         self.data = dict(header, objects=old.get("objects", {}) if same else {})

@@ -68,6 +68,9 @@ def test_folds_with_different_seeds_are_complete_and_averaged_by_object(tmp_path
     C.merge_results(json_path, header, fold0)
     fold1 = {"fold1/b": dict(name="Mug B", folder="b", group="fold1", role="test")}
     header1 = dict(header, seeds=[0])
+    with pytest.raises(C.DVKError, match="another 05_evaluate.py is writing .*shard1of1.json"):
+        C.ShardPart(json_path, (1, 1), header1, fresh=False)      # a second writer of the same part, at once
+    del part                                                       # the first run ends: its lock goes with it
     part = C.ShardPart(json_path, (1, 1), header1, fresh=False)
     part.add("fold1/b", fold1["fold1/b"], 0, [dict(yaw_deg=y, success=False, steps=200) for y in (0.0, 180.0)])
     got = C.merge_results(json_path, header1, fold1)
