@@ -3842,6 +3842,7 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
             stride = train_stride if e.get("role") == "train" else 1     # more than asked (an earlier run) is kept
             # complete: every seed this run asks of it and every seed it has begun, all their yaws
             need = (asked_seeds if key in asked else set()) | {int(s) for s, x in e["seeds"].items() if x}
+            need = need or set(seeds)                     # listed with no rollouts yet: all of them to run
             todo = sum((key, s, j) not in done for s in need for j in range(0, n, stride))
             k = sum(len(v) for v in e["seeds"].values())
             if todo:

@@ -77,6 +77,10 @@ def test_folds_with_different_seeds_are_complete_and_averaged_by_object(tmp_path
     assert not [k for k, e in got["objects"].items() if "incomplete" in e], got["objects"]
     avg = C.role_averages(got)["test"]
     assert (avg.k, avg.n) == (3, 6) and avg.mean == pytest.approx((0.75 + 0.0) / 2) and len(avg.seeds) == 1
+    listed = {"fold2/c": dict(name="Mug C", folder="c", group="fold2", role="test")}   # an earlier run's plan only
+    C.merge_results(json_path, header1, listed)
+    got = C.merge_results(json_path, header1, fold1)["objects"]                  # not asked now, no rollouts
+    assert got["fold2/c"]["incomplete"] == "0 of 4 rollouts" and not C.counted(got["fold2/c"])
     header2 = dict(header, seeds=[0, 1])          # asking fold 1 for seeds 0 and 1: seed 1 is still to run
     assert C.merge_results(json_path, header2, fold1)["objects"]["fold1/b"]["incomplete"] == "2 of 4 rollouts"
 
