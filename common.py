@@ -4117,19 +4117,17 @@ def write_ablation_table(out: Path) -> None:
 def matched_rates(ra: dict, rb: dict, role: str) -> tuple[Rate | None, Rate | None]:
     """Two methods' pooled lifts over the rollouts both ran on `role`'s counted objects: the same
     object, seed and yaw (so a method with more seeds or folds evaluated is not compared on them)."""
-    wins = {"a": [], "b": []}
+    pairs = []                                        # (a lifted, b lifted) per shared rollout
     for key, ea in ra["objects"].items():
         eb = rb["objects"].get(key)
         if ea["role"] != role or eb is None or not (counted(ea) and counted(eb)):
             continue
         for seed, xs in ea["seeds"].items():
-            ya = {round(r["yaw_deg"], 3): r["success"] for r in xs}
             yb = {round(r["yaw_deg"], 3): r["success"] for r in eb["seeds"].get(seed, [])}
-            for yaw in sorted(ya.keys() & yb.keys()):
-                wins["a"].append(ya[yaw]), wins["b"].append(yb[yaw])
-    if not wins["a"]:
+            pairs += [(r["success"], yb[round(r["yaw_deg"], 3)]) for r in xs if round(r["yaw_deg"], 3) in yb]
+    if not pairs:
         return None, None
-    return tuple(Rate(np.array([np.mean(w)]), int(sum(w)), len(w)) for w in (wins["a"], wins["b"]))
+    return tuple(Rate(np.array([np.mean(w)]), int(sum(w)), len(w)) for w in zip(*pairs))
 
 
 def delta_interval(a: Rate | None, b: Rate | None) -> tuple[float, float, float]:
