@@ -110,6 +110,7 @@ def parse_args():
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--lr", type=float, help="override the preset's Adam learning rate (on a resumed run: from its next epoch)")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
     p.add_argument("--envs", type=int, default=4, help="environments stepped in lockstep per object during checks")
@@ -248,9 +249,11 @@ def train(args, budget):
     image = args.encoder in C.IMAGE_ENCODERS
     cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
            **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
-    for k in ("epochs", "eval_every", "eval_rollouts", "hidden"):
+    for k in ("epochs", "eval_every", "eval_rollouts", "hidden", "lr"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
+    if not cfg["lr"] > 0:
+        raise C.DVKError(f"--lr is Adam's step size: a positive number (got {cfg['lr']})")
     names = C.demo_objects(args.demos, args.objects) or training_objects(args)   # an .hdf5: its object
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold, args.features)
@@ -310,6 +313,8 @@ def train(args, budget):
     resume_key = dict(spec=spec, frames=len(X), **{k: v for k, v in meta.items() if k not in ("references", "config")},
                       config={k: v for k, v in meta["config"].items() if k != "epochs"})
     log, best = C.resume_training(run_dir, resume_key, model, opt, gen, fresh=args.force)   # after its last epoch
+    for group in opt.param_groups:          # the resumed optimizer state carries its old lr: --lr wins
+        group["lr"] = cfg["lr"]
     t0 = time.time() - (log[-1]["seconds"] if log else 0.0)
     bar = C.progress(range(len(log) + 1, cfg["epochs"] + 1), desc="epochs")
     for epoch in bar:

@@ -127,3 +127,15 @@ def test_intra_references_clustered_on_the_held_out_mug(chain, tmp_path):
             "--features", chain["features"], "--references", chain["features"] / "references.npz", "--runs", tmp_path,
             ok=False)
     one_line_error(r, "clustered on the held-out Mug D", "03_cluster_references.py --preset tiny --benchmark intra --fold 3")
+
+
+def test_learning_rate_override(chain, tmp_path):
+    """--lr reaches Adam: at 1e-7 the tiny run's loss hardly moves (the preset's 1e-3 drops it >= 10x,
+    test_bc_loss_goes_down), and the policy records the rate it was trained with; a rate <= 0 is refused."""
+    args = ("--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"], "--runs", tmp_path,
+            "--eval-rollouts", "0")
+    run("04_train_bc.py", *args, "--lr", "1e-7")
+    log = [json.loads(l) for l in (tmp_path / "inter_dvk-mlp_s0" / "train_log.jsonl").read_text().splitlines()]
+    assert log[0]["loss"] / log[-1]["loss"] < 1.5, (log[0]["loss"], log[-1]["loss"])
+    assert C.load_policy(tmp_path / "inter_dvk-mlp_s0" / "policy.pt", "04")[1]["config"]["lr"] == 1e-7
+    one_line_error(run("04_train_bc.py", *args, "--lr", "0", ok=False), "--lr", "positive")
