@@ -81,7 +81,8 @@ def parse_args():
     p.add_argument("--force", action="store_true", help="re-evaluate rollouts already in the JSON (this shard's)")
     C.add_shard_args(p, "rollouts (object x seed x yaw; each shard writes results/<stem>.parts/, merged into the tables)",
                      "rollouts")
-    p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables")
+    p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables, "
+                   "under the R, R_train, horizon and seeds they were run with")
     return p.parse_args()
 
 
@@ -182,6 +183,27 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
     return recorded
 
 
+def saved_settings(json_path: Path, args, cfg: dict) -> dict:
+    """--merge: R, R_train, the horizon and the seeds of the results it merges (the JSON, else the
+    newest part), not the preset's: merged under other settings, none of their rollouts would count.
+    A flag that contradicts them fails."""
+    parts = sorted(C.parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime)
+    src = json_path if json_path.exists() else (parts[-1] if parts else None)
+    if src is None:
+        return cfg
+    saved = C.load_json(src, C.rerun_05(src))
+    saved.setdefault("train_rollouts", saved.get("rollouts"))
+    cfg = dict(cfg)
+    for k in ("rollouts", "train_rollouts", "horizon", "seeds"):
+        given = getattr(args, k)
+        if k != "seeds" and given is not None and saved.get(k) is not None and given != saved[k]:
+            raise C.DVKError(f"{src} holds --{k.replace('_', '-')} {saved[k]}, not {given}: leave the flag out "
+                             f"to merge it, or rerun 05 without --merge to evaluate with {given}")
+        if given is None and saved.get(k) is not None:
+            cfg[k] = saved[k]
+    return cfg
+
+
 def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     """Steps 2-4 for one method: its policies, this shard's part of the R rollouts x S seeds per
     object (a rerun skips finished rollouts), everything that exists merged into the table, box plot
@@ -189,6 +211,8 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     bench = "expert" if args.expert else args.benchmark
     stem = bench if args.expert else f"{bench}_{method}"
     json_path = out / f"{stem}.json"
+    if args.merge:
+        cfg = saved_settings(json_path, args, cfg)
     header = dict(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
                   rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
                   **({"train_rollouts": cfg["train_rollouts"]} if cfg["train_rollouts"] != cfg["rollouts"] else {}))

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import common as C
-from conftest import run_script as run
+from conftest import one_line_error, run_script as run
 
 TINY_FOLDERS = [C.folder_name(n) for n in C.PRESETS["tiny"]["objects"]]     # Mug D, Screwdriver
 
@@ -165,6 +165,34 @@ def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
     run("05_evaluate.py", *args, "--merge")
     assert json.loads((res / "inter_dvk-mlp.json").read_text())["objects"] == got["objects"]
     assert (res / "inter_dvk-mlp.md").read_text() == (chain["results"] / "inter_dvk-mlp.md").read_text()
+
+
+def test_merge_keeps_the_settings_the_results_were_run_with(tmp_path):
+    """05 --merge with no flags merges under the JSON's R, R_train, horizon and seeds, not the
+    preset's (under those it would find none of the rollouts and rewrite the table empty); without the
+    JSON it takes them from the newest part; a flag that contradicts them is a one-line error."""
+    res = tmp_path / "results"
+    json_path = res / "inter_dvk-mlp.json"
+    header = dict(benchmark="inter", method="dvk-mlp", preset="tiny", rollouts=4, horizon=30, seeds=[0, 1],
+                  train_rollouts=2)
+    plan = {"inter/a": dict(name="A", folder="a", group="inter", role="test"),
+            "inter/b": dict(name="B", folder="b", group="inter", role="train")}
+    part = C.ShardPart(json_path, (1, 1), header, fresh=True)
+    yaws = C.even_yaws(4)
+    for s in (0, 1):
+        part.add("inter/a", plan["inter/a"], s, [dict(yaw_deg=y, success=j < 3 - s, steps=20) for j, y in enumerate(yaws)])
+        part.add("inter/b", plan["inter/b"], s, [dict(yaw_deg=yaws[j], success=True, steps=25) for j in (0, 2)])
+    want = C.merge_results(json_path, header, plan)
+    assert C.rate_of(want["objects"]["inter/a"]).k == 5 and "incomplete" not in want["objects"]["inter/a"]
+    for drop_json in (False, True):
+        if drop_json:
+            json_path.unlink()
+        run("05_evaluate.py", "--preset", "tiny", "--merge", "--results", res)    # the preset says R=2, seeds [0]
+        assert json.loads(json_path.read_text()) == want
+        assert "5/8" in (res / "inter_dvk-mlp.md").read_text()
+    r = run("05_evaluate.py", "--preset", "tiny", "--merge", "--results", res, "--rollouts", 6, ok=False)
+    one_line_error(r, "holds --rollouts 4, not 6")
+    assert json.loads(json_path.read_text()) == want                               # nothing rewritten
 
 
 def test_expert_shards_equal_the_unsharded_rollouts(tmp_path):
