@@ -187,7 +187,7 @@ def saved_settings(json_path: Path, args, cfg: dict) -> dict:
     """--merge: R, R_train, the horizon and the seeds of the results it merges (the JSON, else the
     newest part), not the preset's: merged under other settings, none of their rollouts would count.
     A flag that contradicts them fails."""
-    parts = sorted(C.parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime)
+    parts = C.part_files(json_path)
     src = json_path if json_path.exists() else (parts[-1] if parts else None)
     if src is None:
         return cfg

@@ -3730,6 +3730,11 @@ def parts_dir(json_path: Path) -> Path:
     return Path(json_path).with_suffix(".parts")
 
 
+def part_files(json_path: Path) -> list:
+    """The shard parts of results/<stem>.json, older first (a later rerun, --force, wins)."""
+    return sorted(parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime)
+
+
 def yaw_index(yaw_deg: float, n: int) -> int:
     """The position of an even_yaws(n) yaw (rollout j has yaw j * 360 / n)."""
     return int(round(yaw_deg * n / 360.0)) % n
@@ -3759,8 +3764,7 @@ def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> 
     with_json) and its parts made with this config (rollouts, horizon); parts are read after the
     JSON, older first, so a later rerun (--force) wins."""
     done = {}
-    sources = ([json_path] if with_json and Path(json_path).exists() else []) + sorted(
-        parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime)
+    sources = ([json_path] if with_json and Path(json_path).exists() else []) + part_files(json_path)
     for p in sources:
         d = load_json(p, rerun_05(p))
         if {k: d.get(k) for k in config} != config:
@@ -3817,7 +3821,7 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
         objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete")}
                    for k, e in (old.get("objects", {}) if same else {}).items()}
         timing, extra = {}, {}
-        for p in sorted(parts_dir(json_path).glob("shard*.json"), key=lambda p: p.stat().st_mtime):
+        for p in part_files(json_path):
             d = load_json(p, rerun_05(p))
             if {k: d.get(k) for k in config} == config:
                 extra.update({k: v for k, v in d.items() if k != "objects"})      # e.g. the dtypes
