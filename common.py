@@ -1606,10 +1606,15 @@ BACKBONES = ("dinov2_vits14_imgfocus", "dino_vits8", "random")
 # its fp32 accumulator (torch.ops.mkldnn, what torch.compile emits on CPU); plain ops elsewhere.
 # On this CPU (1 thread, bf16) they save the separate GELU and add passes (tests/bench_vision.py).
 _MKLDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+# oneDNN computes bf16 only on CPUs with AVX-512 (fast with AMX / AVX512-BF16). An AVX2-only CPU has
+# no bf16 linear in oneDNN (it raises "could not create a primitive descriptor"), and its bf16
+# matmuls are emulated, ~10x slower than fp32 (AMD EPYC, AVX2: 360 ms against 32 ms at the qkv shape).
+NATIVE_BF16 = torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _fused_ok(x) -> bool:
-    return _MKLDNN_LINEAR and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16)
+    return (_MKLDNN_LINEAR and x.device.type == "cpu"
+            and (x.dtype == torch.float32 or x.dtype == torch.bfloat16 and NATIVE_BF16))
 
 
 def linear(x, w, b):
@@ -2129,9 +2134,11 @@ class KMeansResult:
 # an explicit option (--matmul-dtype) with a fixed default, recorded in references.npz, policy.pt
 # and the results JSON. (It used to be picked by timing both dtypes on the machine at hand, so a
 # busy machine could give other references than an idle one.) bf16 is ~1.8x faster on CPUs with
-# AMX / AVX512-BF16 (tests/bench_vision.py); K-Means rescores bf16's near-ties in float32.
+# AMX / AVX512-BF16 (tests/bench_vision.py); K-Means rescores bf16's near-ties in float32. The
+# default follows what the CPU can do, not how busy it is: bf16 where oneDNN runs it (NATIVE_BF16),
+# fp32 on an AVX2-only CPU. The same default is stage 02's ViT dtype (--dtype).
 MATMUL_DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
-MATMUL_DTYPE_DEFAULT = "bf16"
+MATMUL_DTYPE_DEFAULT = "bf16" if NATIVE_BF16 else "fp32"
 _MATMUL_DTYPE = None                # None: the default; set_matmul_dtype (or a benchmark) sets it
 
 
@@ -2154,7 +2161,8 @@ def set_matmul_dtype(name: str) -> str:
 
 def add_matmul_dtype_arg(p) -> None:
     p.add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default=MATMUL_DTYPE_DEFAULT,
-                   help="dtype of K-Means' matmuls and the image encoders' autocast (recorded in the outputs)")
+                   help="dtype of K-Means' matmuls and the image encoders' autocast (recorded in the outputs; "
+                        "default bf16 on CPUs with AVX-512, fp32 on AVX2-only ones)")
 
 
 def _best_centroid(xn, xl, C, chunk, exact=False):
@@ -3812,13 +3820,15 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
     """results/<stem>.json from whatever exists: the JSON itself, then every shard's part (later
     parts win; every seed found is kept). header: benchmark, method, preset, rollouts, horizon,
     seeds, ...; plan: {key: entry info} of the objects this run knows (no assets: 'missing'). An object
-    with rollouts still to do gets 'incomplete': 'k of n rollouts' (the table lists it and leaves
-    it out of the averages). Serialised by a lock file, so shards that finish together merge in turn."""
+    with rollouts still to do gets 'incomplete': 'k of n rollouts' and 'complete_seeds': the seeds
+    that have all its yaws; the tables count it over those (a seed still being rolled out does not
+    take its finished seeds out of the averages) and leave it out only while none is complete.
+    Serialised by a lock file, so shards that finish together merge in turn."""
     config = {k: header[k] for k in ("rollouts", "horizon")}
     with file_lock(ensure_writable_dir(parts_dir(json_path)) / ".lock"):
         old = load_json(json_path, rerun_05(json_path)) if Path(json_path).exists() else {}
         same = {k: old.get(k) for k in config} == config       # other seeds: theirs are kept, the table shows header's
-        objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete")}
+        objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete", "complete_seeds")}
                    for k, e in (old.get("objects", {}) if same else {}).items()}
         timing, extra = {}, {}
         for p in part_files(json_path):
@@ -3847,10 +3857,11 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
             # complete: every seed this run asks of it and every seed it has begun, all their yaws
             need = (asked_seeds if key in asked else set()) | {int(s) for s, x in e["seeds"].items() if x}
             need = need or set(seeds)                     # listed with no rollouts yet: all of them to run
-            todo = sum((key, s, j) not in done for s in need for j in range(0, n, stride))
-            k = sum(len(v) for v in e["seeds"].values())
+            left = {s: sum((key, s, j) not in done for j in range(0, n, stride)) for s in sorted(need)}
+            todo, k = sum(left.values()), sum(len(v) for v in e["seeds"].values())
             if todo:
                 e["incomplete"] = f"{k} of {k + todo} rollouts"
+                e["complete_seeds"] = [s for s, x in left.items() if not x]
             if key in timing:
                 e["timing"] = merge_timing(timing[key])
         results = {**(old if same else {}), **extra, **header, "objects": objects}
@@ -3889,11 +3900,24 @@ class Rate(NamedTuple):
         return wilson(self.k, self.n)
 
 
+def counted_seeds(entry: dict) -> dict:
+    """{seed: rollouts} that the tables count for an object: every seed with rollouts once it is
+    complete; while rollouts are still to run (shards, an interrupted run), its complete seeds only."""
+    if "missing" in entry:
+        return {}
+    if "incomplete" in entry:
+        return {str(s): entry["seeds"][str(s)] for s in entry.get("complete_seeds", [])}
+    return {s: x for s, x in entry["seeds"].items() if x}
+
+
+def pooled_rate(seed_rollouts: list) -> Rate:
+    return Rate(np.array([np.mean([r["success"] for r in x]) for x in seed_rollouts]),
+                sum(r["success"] for x in seed_rollouts for r in x), sum(len(x) for x in seed_rollouts))
+
+
 def rate_of(entry) -> Rate:
-    """An object's Rate over every seed's rollouts (seeds without any yet left out)."""
-    rs = [x for x in entry["seeds"].values() if x]
-    return Rate(np.array([np.mean([r["success"] for r in x]) for x in rs]),
-                sum(r["success"] for x in rs for r in x), sum(len(x) for x in rs))
+    """An object's Rate over the seeds the tables count for it (counted_seeds)."""
+    return pooled_rate(list(counted_seeds(entry).values()))
 
 
 def ceiling_cell(folder: str, ceiling: dict) -> str:
@@ -3913,15 +3937,24 @@ def fmt_cell(rate: Rate) -> str:
 
 
 def counted(e: dict) -> bool:
-    """An object in the averages: it has assets and all its rollouts (no 'missing', no 'incomplete')."""
-    return "missing" not in e and "incomplete" not in e
+    """An object in the averages: it has assets and at least one seed with all its rollouts."""
+    return bool(counted_seeds(e))
+
+
+def seeds_note(e: dict) -> str:
+    """'seeds 0, 1 of 0-2; 37 of 60 rollouts': which seeds an incomplete object is counted over."""
+    begun = sorted(int(s) for s, x in e["seeds"].items() if x)
+    return f"seeds {', '.join(map(str, e['complete_seeds']))} of {', '.join(map(str, begun))}; {e['incomplete']}"
 
 
 def result_cell(e: dict) -> str:
     if "missing" in e:
         return f"missing ({e['missing']})"
-    if "incomplete" in e:
-        return (fmt_cell(rate_of(e)) + ", " if any(e["seeds"].values()) else "") + f"incomplete ({e['incomplete']})"
+    if "incomplete" in e and counted(e):
+        return f"{fmt_cell(rate_of(e))} †"
+    if "incomplete" in e:                                  # no seed complete yet: what has run so far
+        so_far = [x for x in e["seeds"].values() if x]
+        return (fmt_cell(pooled_rate(so_far)) + ", " if so_far else "") + f"incomplete ({e['incomplete']})"
     return fmt_cell(rate_of(e))
 
 
@@ -3931,7 +3964,7 @@ def role_averages(results: dict) -> dict:
     for e in results["objects"].values():
         if counted(e):
             per.setdefault(e["role"], []).append(rate_of(e))
-            seed_sets.setdefault(e["role"], set()).add(tuple(s for s, x in e["seeds"].items() if x))
+            seed_sets.setdefault(e["role"], set()).add(tuple(counted_seeds(e)))
     # objects evaluated with different seeds (intra: fold 0 with 3, the others with 1 so far): the
     # mean of the objects' means, no std over seeds (the seeds do not line up)
     return {r: Rate(np.mean([x.seeds for x in v], axis=0) if len(seed_sets[r]) == 1
@@ -3975,10 +4008,17 @@ def write_table(path: Path, results: dict, ceiling: dict) -> None:
         lines.append(f"| {label} | ({n[role]} object{'s' if n[role] != 1 else ''}) | {fmt_cell(avg)} | |")
     missing = [e["name"] for e in results["objects"].values() if "missing" in e]
     lines += ["", f"Missing (not evaluated, not in the averages): {', '.join(missing) if missing else 'none'}.", ""]
-    todo = [f"{e['name']} ({e['incomplete']})" for e in results["objects"].values() if "incomplete" in e]
-    if todo:                                      # shards or an interrupted run still to finish
-        lines += [f"Incomplete (rollouts still to run, not in the averages): {', '.join(todo)}.", ""]
+    lines += [x for note in incomplete_notes(results["objects"].values()) for x in (note, "")]
     write_markdown(path, lines)
+
+
+def incomplete_notes(entries, label: str = "") -> list:
+    """The lines under a table that say which objects still have rollouts to run, and what they count."""
+    part = [f"{e['name']} ({seeds_note(e)})" for e in entries if "incomplete" in e and counted(e)]
+    none = [f"{e['name']} ({e['incomplete']})" for e in entries if "incomplete" in e and not counted(e)]
+    return ([f"{label}† Rollouts still to run; counted, in the cell and the averages, over the seeds complete for "
+             f"it: {', '.join(part)}."] if part else []) + \
+           ([f"{label}Incomplete (no seed complete yet, not in the averages): {', '.join(none)}."] if none else [])
 
 
 def load_methods(out: Path, bench: str) -> dict:
@@ -4039,13 +4079,16 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     methods = list(runs)
     paper = [m for m in methods if m in PAPER_RESULTS.get(bench, {})]       # the paper's column beside ours
     rows = {}                                         # key -> (role, label, folder, {method: rates|None}, name, group)
+    partial = set()                                   # (key, method): counted over its complete seeds only (†)
     for m, r in runs.items():
         for key, e in r["objects"].items():
             row = rows.setdefault(key, (e["role"], object_label(e), e["folder"], {}, e["name"], e["group"]))
-            row[3][m] = None if "missing" in e else "incomplete" if "incomplete" in e else rate_of(e)
+            row[3][m] = None if "missing" in e else rate_of(e) if counted(e) else "incomplete"
+            if "incomplete" in e and counted(e):
+                partial.add((key, m))
     avgs = {m: role_averages(r) for m, r in runs.items()}
 
-    def cells(values: dict) -> list:
+    def cells(values: dict, key: str = "") -> list:
         # ties share a mark; no mark when nothing succeeded (an all-zero row would be all bold)
         means = sorted({round(100 * v.mean, 1) for v in values.values() if isinstance(v, Rate)} - {0.0},
                        reverse=True) + [None, None]
@@ -4055,7 +4098,7 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
             if not isinstance(v, Rate):
                 out_.append("missing" if v is None else v)
                 continue
-            c, mu = fmt_cell(v), round(100 * v.mean, 1)
+            c, mu = fmt_cell(v) + (" †" if (key, m) in partial else ""), round(100 * v.mean, 1)
             out_.append(f"**{c}**" if mu == means[0] and len(values) > 1 else f"*{c}*" if mu == means[1] else c)
         return out_
 
@@ -4069,7 +4112,7 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     for role, label in (("train", "Train"), ("test", "Test")):
         for key, (r_, name, folder, values, obj, group) in sorted(rows.items(), key=lambda kv: kv[0].split("/")[0]):
             if r_ == role:
-                lines.append(f"| {label} | {name} | " + " | ".join(cells(values)) + f" | {ceiling_cell(folder, ceiling)} |"
+                lines.append(f"| {label} | {name} | " + " | ".join(cells(values, key)) + f" | {ceiling_cell(folder, ceiling)} |"
                              + "".join(f" {paper_cell(bench, m, role, obj, group)} |" for m in paper))
     for role, label in (("train", "Train Avg."), ("test", "Out-Of-Distribution Avg.")):
         lines.append(f"| {label} | | " + " | ".join(cells({m: a.get(role, "n/a") for m, a in avgs.items()})) + " | |"
@@ -4077,6 +4120,8 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
     lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}"
                      + (f" ({r['train_rollouts']} on a training object)" if "train_rollouts" in r else "")
                      + f", horizon {r['horizon']}" for m, r in runs.items()]
+    notes = [x for m, r in runs.items() for x in incomplete_notes(r["objects"].values(), f"{method_label(m)}: ")]
+    lines += [""] + notes if notes else []         # shards or interrupted runs still to finish
     if "dvk-mlp" in avgs and len(methods) > 1:        # the question: is a gap outside the intervals?
         lines += ["", "Each method minus DVK-MLP on the rollouts both ran (same objects, seeds and yaws; lifts pooled), "
                   "percentage points with Newcombe's 95% interval (a gap is a lead only where its interval excludes 0):", ""]
@@ -4126,8 +4171,9 @@ def matched_rates(ra: dict, rb: dict, role: str) -> tuple[Rate | None, Rate | No
         eb = rb["objects"].get(key)
         if ea["role"] != role or eb is None or not (counted(ea) and counted(eb)):
             continue
-        for seed, xs in ea["seeds"].items():
-            yb = {round(r["yaw_deg"], 3): r["success"] for r in eb["seeds"].get(seed, [])}
+        seeds_b = counted_seeds(eb)
+        for seed, xs in counted_seeds(ea).items():
+            yb = {round(r["yaw_deg"], 3): r["success"] for r in seeds_b.get(seed, [])}
             pairs += [(r["success"], yb[round(r["yaw_deg"], 3)]) for r in xs if round(r["yaw_deg"], 3) in yb]
     if not pairs:
         return None, None

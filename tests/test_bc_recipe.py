@@ -167,12 +167,12 @@ def test_state_mlp_trained_on_four_mug_demos_lifts_in_the_closed_loop(tmp_path):
 
 def test_live_keypoints_equal_the_offline_keypoints_04_trained_on(chain):
     """04 computes K(I) offline from stage 02's saved keys (batches of 16); 05 computes it live from
-    the frames. With stage 02's default bf16 (recorded in the policy, used by the live ViT) they are
+    the frames. With stage 02's default dtype (recorded in the policy, used by the live ViT) they are
     the same on the same frames, whatever the live batch size (1 or 4 envs): the ViT's output for a
     frame does not depend on its batch."""
     demos, feats = chain["demos"], chain["features"]
     model, meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
-    assert meta["vit_dtype"] == "bf16"
+    assert meta["vit_dtype"] == C.MATMUL_DTYPE_DEFAULT
     folder = C.folder_name("Mug D")
     offline = C.vit_state_offline("dvk", dict(np.load(feats / f"{folder}.npz")), meta["references"].numpy())
     demo = np.load(demos / f"{folder}.npz")

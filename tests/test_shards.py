@@ -82,7 +82,47 @@ def test_folds_with_different_seeds_are_complete_and_averaged_by_object(tmp_path
     got = C.merge_results(json_path, header1, fold1)["objects"]                  # not asked now, no rollouts
     assert got["fold2/c"]["incomplete"] == "0 of 4 rollouts" and not C.counted(got["fold2/c"])
     header2 = dict(header, seeds=[0, 1])          # asking fold 1 for seeds 0 and 1: seed 1 is still to run
-    assert C.merge_results(json_path, header2, fold1)["objects"]["fold1/b"]["incomplete"] == "2 of 4 rollouts"
+    got = C.merge_results(json_path, header2, fold1)["objects"]["fold1/b"]
+    assert got["incomplete"] == "2 of 4 rollouts" and got["complete_seeds"] == [0] and C.counted(got)
+
+
+def test_a_seed_still_running_keeps_the_finished_seeds_in_the_tables(tmp_path):
+    """Scratch-MLP's seed 1 is part-rolled-out on the test object b (1 of its 2 yaws) and not begun
+    on c, whose seed 0 is half done too: b is counted over seed 0 (marked †, listed under the
+    tables); c has no complete seed, so c alone leaves the averages. The matched line pairs
+    DVK-MLP's and Scratch-MLP's rollouts over the counted seeds only."""
+    header = dict(benchmark="inter", method="dvk-mlp", preset="cpu", rollouts=2, horizon=200, seeds=[0, 1])
+    plan = {k: dict(name=k.upper(), folder=k, group="inter", role="train" if k == "a" else "test") for k in "abc"}
+    yaws = C.even_yaws(2)
+    wins = {"dvk-mlp": {("a", 0): [1, 1], ("a", 1): [1, 0], ("b", 0): [1, 0], ("b", 1): [1, 1], ("c", 0): [0, 1], ("c", 1): [0, 0]},
+            "scratch-mlp": {("a", 0): [0, 1], ("a", 1): [0, 0], ("b", 0): [0, 0], ("b", 1): [1], ("c", 0): [1]}}
+    got = {}
+    for method, w in wins.items():
+        json_path = tmp_path / f"inter_{method}.json"
+        part = C.ShardPart(json_path, (1, 1), dict(header, method=method), fresh=True)
+        for (key, seed), xs in w.items():
+            part.add(key, plan[key], seed, [dict(yaw_deg=y, success=bool(x), steps=9) for y, x in zip(yaws, xs)])
+        got[method] = C.merge_results(json_path, dict(header, method=method), plan)
+        del part
+    dvk, scratch = (got[m]["objects"] for m in wins)
+    assert not any("incomplete" in e for e in dvk.values())
+    assert scratch["b"]["incomplete"] == "3 of 4 rollouts" and scratch["b"]["complete_seeds"] == [0]
+    assert C.counted(scratch["b"]) and (C.rate_of(scratch["b"]).k, C.rate_of(scratch["b"]).n) == (0, 2)
+    assert scratch["c"]["complete_seeds"] == [] and not C.counted(scratch["c"])
+    avg = C.role_averages(got["scratch-mlp"])["test"]
+    assert (avg.k, avg.n) == (0, 2)                                  # b over seed 0; c not counted
+    a, b = C.matched_rates(got["scratch-mlp"], got["dvk-mlp"], "test")
+    assert (a.k, a.n, b.k, b.n) == (0, 2, 1, 2)                      # b's seed-0 yaws only
+    C.write_table(tmp_path / "t.md", got["scratch-mlp"], {})
+    table = (tmp_path / "t.md").read_text()
+    assert "| Test | B | 0.0 (0/2, 0-66) † |" in table
+    assert "seeds complete for it: B (seeds 0 of 0, 1; 3 of 4 rollouts)." in table
+    assert "Incomplete (no seed complete yet, not in the averages): C (1 of 4 rollouts)." in table
+    assert "| Out-Of-Distribution Avg. | (1 object) | 0.0 (0/2, 0-66) |" in table
+    C.write_comparison(tmp_path, "inter", {})
+    comparison = (tmp_path / "inter_comparison.md").read_text()
+    assert "0.0 (0/2, 0-66) †" in comparison and "Scratch-MLP: † Rollouts still to run" in comparison
+    assert "out-of-distribution 0/2 against 1/2" in comparison
 
 
 def test_same_seed_demos_are_byte_identical_sharded_and_resumed(chain, tmp_path):
@@ -129,8 +169,8 @@ def test_interrupted_training_resumes_to_the_same_weights(chain, tmp_path):
     losses = [[json.loads(l)["loss"] for l in (d / "train_log.jsonl").read_text().splitlines()]
               for d in (chain["runs"] / "inter_dvk-mlp_s0", run_dir)]
     assert losses[0] == losses[1] and len(losses[0]) == 20 and losses[0][0] > losses[0][-1]
-    assert got["epoch"] == 20 and got["matmul_dtype"] == "bf16" == want["matmul_dtype"]   # the dtype is recorded
-    assert str(np.load(chain["features"] / "references.npz")["matmul_dtype"]) == "bf16"     # 03's K-Means too
+    assert got["epoch"] == 20 and got["matmul_dtype"] == C.MATMUL_DTYPE_DEFAULT == want["matmul_dtype"]   # the dtype is recorded
+    assert str(np.load(chain["features"] / "references.npz")["matmul_dtype"]) == C.MATMUL_DTYPE_DEFAULT     # 03's K-Means too
 
 
 def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
@@ -159,7 +199,7 @@ def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
         assert got["objects"][key].get("seeds") == e.get("seeds"), key
         assert "incomplete" not in got["objects"][key] and got["objects"][key].get("missing") == e.get("missing")
     assert (res / "inter_dvk-mlp.md").read_text() == (chain["results"] / "inter_dvk-mlp.md").read_text()
-    assert got["matmul_dtype"] == "bf16" and got["vit_dtype"] == "bf16"
+    assert got["matmul_dtype"] == C.MATMUL_DTYPE_DEFAULT == got["vit_dtype"]
     (res / "inter_dvk-mlp.json").unlink()                 # --merge alone rebuilds the results from the parts
     (res / "inter_dvk-mlp.md").unlink()
     run("05_evaluate.py", *args, "--merge")

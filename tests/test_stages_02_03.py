@@ -44,11 +44,11 @@ def test_features_are_well_formed(chain):
         assert str(f["backbone"]) == "dinov2_vits14_imgfocus" and int(f["grid"]) == 8
         assert int(f["image_size"]) == 112 and int(f["demo_image_size"]) == 96
         assert int(f["frames"]) == T and np.array_equal(f["episode_starts"], demo["episode_starts"])
-        assert str(f["object"]) == folder and str(f["dtype"]) == "bf16"
+        assert str(f["object"]) == folder and str(f["dtype"]) == C.MATMUL_DTYPE_DEFAULT
         # consecutive frames of one episode look alike, frames of the two objects less so
         k = torch.nn.functional.normalize(torch.from_numpy(f["keys"][:2]).float().flatten(1, 2), dim=-1)
         assert float((k[0] * k[1]).sum(-1).mean()) > 0.95
-    assert re.search(r"\d+ frames in [\d.]+ s: [\d.]+ frames/s \(dinov2_vits14_imgfocus, bf16, batch 16, 112 px", r02.stdout)
+    assert re.search(r"\d+ frames in [\d.]+ s: [\d.]+ frames/s \(dinov2_vits14_imgfocus, " + C.MATMUL_DTYPE_DEFAULT + r", batch 16, 112 px", r02.stdout)
     assert not list(feats.glob("*.tmp*")) and not list(feats.glob(".*tmp*"))
 
 
@@ -62,12 +62,16 @@ def test_existing_features_are_skipped_unless_forced(chain):
 
 
 def test_fp32_agrees_with_bf16(chain, short_demos, tmp_path):
-    feats = chain["features"]
-    run_script("02_extract_features.py", "--preset", "tiny", "--objects", "Screwdriver", "--dtype", "fp32",
+    """The chain's features in the default dtype against the other one, on the same 16 frames (on
+    an AVX2-only CPU the default is fp32 and this runs bf16, emulated: slow but correct)."""
+    other = "fp32" if C.MATMUL_DTYPE_DEFAULT == "bf16" else "bf16"
+    run_script("02_extract_features.py", "--preset", "tiny", "--objects", "Screwdriver", "--dtype", other,
                "--demos", short_demos, "--out", tmp_path)
-    f32 = torch.from_numpy(C.load_npz(tmp_path / f"{SCREWDRIVER}.npz", "02")["keys"]).float()   # 16 x 8 x 8 x 384
-    bf16 = torch.from_numpy(C.load_npz(feats / f"{SCREWDRIVER}.npz", "02")["keys"][:16]).float()
-    assert float(torch.nn.functional.cosine_similarity(f32, bf16, dim=-1).min()) > 0.999
+    got = C.load_npz(tmp_path / f"{SCREWDRIVER}.npz", "02")
+    assert str(got["dtype"]) == other
+    a = torch.from_numpy(got["keys"]).float()                                                  # 16 x 8 x 8 x 384
+    b = torch.from_numpy(C.load_npz(chain["features"] / f"{SCREWDRIVER}.npz", "02")["keys"][:16]).float()
+    assert float(torch.nn.functional.cosine_similarity(a, b, dim=-1).min()) > 0.999
 
 
 def test_references_are_well_formed(chain):
