@@ -185,7 +185,7 @@ def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
     r = run("05_evaluate.py", *args, "--shard", "1/2", "--envs", 1, "--stop-after", 1)
     table = (res / "inter_dvk-mlp.md").read_text()
     assert "stopped by --stop-after" in r.stdout
-    assert "Incomplete (rollouts still to run, not in the averages): Mug D (1 of 2 rollouts), " \
+    assert "Incomplete (no seed complete yet, not in the averages): Mug D (1 of 2 rollouts), " \
            "Screwdriver (0 of 2 rollouts), Mug A (0 of 2 rollouts)." in table
     r = run("05_evaluate.py", *args, "--shard", "1/2")
     assert r.stdout.count("already evaluated, skipping") == 1                  # Mug D's yaw 0, run before
