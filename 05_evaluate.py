@@ -142,6 +142,7 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
     lockstep; each batch goes into the shard's part file as soon as it ends (a rerun skips it).
     Returns the recorded first rollout (seed 0's yaw 0, keypoints drawn) or None."""
     meta0 = next(iter(policies.values()))[1] if policies else None
+    records = {s: C.policy_record(*policies[s]) for s in policies}     # kept beside each seed's rollouts
     size = meta0["camera_image_size"] if meta0 else 96
     camera = C.recorded_camera(meta0) if meta0 else C.DEFAULT_CAMERA       # the demos' camera
     n_env = max(1, min(args.envs, max(sum(s == t for t, _ in todo) for s, _ in todo)))
@@ -172,7 +173,7 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
                                                  **({"error": r.error} if r.error else {})) for r in rs],
                              dict(env_steps=sum(r.steps for r in rs), wall_s=dt, loop_s=dt, envs=n_env,
                                   vit_s=round(sum(e.seconds for e in vit_cache.values()) - vit0, 2),
-                                  workers=args.workers, pipeline=args.pipeline))
+                                  workers=args.workers, pipeline=args.pipeline), records.get(s))
                     n_done += len(batch)
                     bar.update(n_done * cfg["horizon"] - bar.n)     # finished rollouts' unused steps count as done
                     if budget.spend(len(batch)):
@@ -232,6 +233,11 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
         header.update(matmul_dtype=meta.get("matmul_dtype", C.MATMUL_DTYPE_DEFAULT),
                       **({"vit_dtype": meta.get("vit_dtype", "bf16")} if meta.get("encoder") in C.VIT_STATES else {}))
     done = {} if args.force else C.finished_rollouts(json_path, config)      # a broken JSON fails here, first
+    rolled_by = {} if args.force else C.recorded_policies(json_path)
+    for key, info, policies in plan:            # a seed resumed with another policy fails here, before any work
+        for s, (model, meta) in policies.items():
+            C.check_same_policy(json_path, key, s, C.policy_record(model, meta), rolled_by,
+                                any(k == key and t == s for k, t, _ in done))
     strips = C.ensure_writable_dir(out / stem)
     part = C.ShardPart(json_path, args.shard, header, fresh=args.force) if plan else None
     present = [key for key, info, _ in plan if "missing" not in info]

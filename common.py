@@ -2981,6 +2981,23 @@ def save_policy(path: Path, model: BCPolicy, meta: dict) -> None:
                                                "in_dim": model.in_dim, **meta}, tmp))
 
 
+def policy_digest(state_dict: dict) -> str:
+    """Short fingerprint of a policy's weights (every tensor, in key order): two runs of 04 with
+    the same seed on the same kind of CPU give the same digest, a retrained or other policy another."""
+    h = hashlib.sha1()
+    for k in sorted(state_dict):
+        h.update(k.encode())
+        h.update(state_dict[k].detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
+def policy_record(model, meta: dict) -> dict:
+    """What 05 records beside a seed's rollouts: the weights' digest, the kept epoch, the dtypes."""
+    return dict(digest=policy_digest(model.state_dict()), epoch=meta.get("epoch"),
+                matmul_dtype=meta.get("matmul_dtype", MATMUL_DTYPE_DEFAULT),
+                **({"vit_dtype": meta.get("vit_dtype", "bf16")} if meta.get("encoder") in VIT_STATES else {}))
+
+
 def load_policy(path: Path, what_to_run: str):
     """(BCPolicy in eval mode, meta dict); a missing file names the command that makes it."""
     path = Path(path)
@@ -3784,6 +3801,26 @@ def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> 
     return done
 
 
+def recorded_policies(json_path: Path) -> dict:
+    """{(key, seed): policy record} of the rollouts already in results/<stem>.json and its parts."""
+    out = {}
+    sources = ([json_path] if Path(json_path).exists() else []) + part_files(json_path)
+    for p in sources:
+        for key, e in load_json(p, rerun_05(p)).get("objects", {}).items():
+            out.update({(key, int(s)): r for s, r in e.get("policies", {}).items()})
+    return out
+
+
+def check_same_policy(json_path: Path, key: str, seed: int, policy: dict, recorded: dict, has_rollouts: bool) -> None:
+    """A seed's rollouts of an object must all come from one policy: resuming them with another
+    (retrained, or trained on another kind of CPU, whose float sums differ) fails in one line."""
+    was = recorded.get((key, seed))
+    if has_rollouts and was is not None and was.get("digest") != policy.get("digest"):
+        raise DVKError(f"{json_path} holds seed {seed}'s rollouts of {key} from policy {was.get('digest')} (epoch "
+                       f"{was.get('epoch')}), but --runs now has {policy.get('digest')} (epoch {policy.get('epoch')}): "
+                       f"evaluate it into other --results, or add --force (it redoes every rollout of this run)")
+
+
 class ShardPart:
     """This shard's rollouts (results/<stem>.parts/shard<i>of<n>.json), rewritten atomically after
     every lockstep batch: {config, objects: {key: {name, folder, group, role, seeds: {seed:
@@ -3806,9 +3843,13 @@ class ShardPart:
         same = all(old.get(k) == header[k] for k in ("rollouts", "horizon"))
         self.data = dict(header, objects=old.get("objects", {}) if same else {})
 
-    def add(self, key: str, info: dict, seed: int, rollouts: list[dict], timing: dict | None = None) -> None:
+    def add(self, key: str, info: dict, seed: int, rollouts: list[dict], timing: dict | None = None,
+            policy: dict | None = None) -> None:
+        """policy: what rolled these out ({digest, epoch, matmul_dtype, vit_dtype}), kept per seed."""
         e = self.data["objects"].setdefault(key, dict(info, seeds={}))
         e["seeds"].setdefault(str(seed), []).extend(rollouts)
+        if policy:
+            e.setdefault("policies", {})[str(seed)] = policy
         if timing:
             t = e.setdefault("timing", {})
             for k, v in timing.items():
@@ -3837,6 +3878,8 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
                 extra.update({k: v for k, v in d.items() if k != "objects"})      # e.g. the dtypes
                 for key, e in d["objects"].items():
                     objects.setdefault(key, {f: v for f, v in e.items() if f not in ("seeds", "timing")})
+                    if e.get("policies"):                                         # each seed's policy
+                        objects[key]["policies"] = {**objects[key].get("policies", {}), **e["policies"]}
                     if "timing" in e:
                         timing.setdefault(key, []).append(e["timing"])
         for key, info in plan.items():

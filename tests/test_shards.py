@@ -173,6 +173,32 @@ def test_interrupted_training_resumes_to_the_same_weights(chain, tmp_path):
     assert str(np.load(chain["features"] / "references.npz")["matmul_dtype"]) == C.MATMUL_DTYPE_DEFAULT     # 03's K-Means too
 
 
+def test_a_seed_is_never_resumed_with_another_policy(chain, tmp_path):
+    """05 records each seed's policy (weights digest, kept epoch, dtypes) beside its rollouts; a
+    rerun whose --runs holds other weights for that seed (retrained, or trained on another kind of
+    CPU) fails in one line before any rollout, instead of mixing two policies in one seed."""
+    res, runs = tmp_path / "results", tmp_path / "runs"
+    res.mkdir()
+    shutil.copy(chain["results"] / "expert_ceiling.json", res)
+    shutil.copytree(chain["runs"] / "inter_dvk-mlp_s0", runs / "inter_dvk-mlp_s0")
+    policy = runs / "inter_dvk-mlp_s0" / "policy.pt"
+    args = ["--preset", "tiny", "--runs", runs, "--results", res, "--envs", 1]
+    run("05_evaluate.py", *args, "--stop-after", 1)
+    model, meta = C.load_policy(policy, "04")
+    want = C.policy_record(model, meta)
+    got = json.loads((res / "inter_dvk-mlp.json").read_text())["objects"][f"inter/{TINY_FOLDERS[0]}"]["policies"]
+    assert got == {"0": want} and want["epoch"] == meta["epoch"] and want["matmul_dtype"] == meta["matmul_dtype"]
+    blob = torch.load(policy, weights_only=False)                  # the same seed, other weights
+    name = next(iter(blob["state_dict"]))
+    blob["state_dict"][name] = blob["state_dict"][name] + 1e-3
+    torch.save(blob, policy)
+    other = C.policy_record(*C.load_policy(policy, "04"))["digest"]
+    assert other != want["digest"]
+    before = (res / "inter_dvk-mlp.json").read_text()
+    line = one_line_error(run("05_evaluate.py", *args, ok=False), "seed 0's rollouts", want["digest"], other, "--force")
+    assert "--results" in line and (res / "inter_dvk-mlp.json").read_text() == before     # nothing run or written
+
+
 def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
     """The tiny benchmark's evaluation in two shards (each object's yaws 0 and 180 fall in
     different shards), the first interrupted after one rollout: while a part is missing the table
