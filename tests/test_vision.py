@@ -371,6 +371,22 @@ def test_fast_path_equals_reference_modules(imgfocus, imgfocus_bf16, camera_fram
 
 
 @needs_imgfocus
+def test_bf16_falls_back_to_plain_ops_without_onednn_bf16(imgfocus, imgfocus_bf16, camera_frames, monkeypatch):
+    """An AVX2-only CPU has no bf16 linear in oneDNN (there common.NATIVE_BF16 is False, and
+    oneDNN would raise): the fused linears then take plain torch ops, whose bf16 keys still agree
+    with the fp32 reference to cosine 0.999 per patch. Forced here, so an AVX-512 machine runs it too."""
+    import common as C
+    monkeypatch.setattr(C, "NATIVE_BF16", False)
+    assert not C._fused_ok(torch.zeros(2, dtype=torch.bfloat16)) and C._fused_ok(torch.zeros(2)) == C._MKLDNN_LINEAR
+    x = normalised(camera_frames[:2], 112)
+    with torch.inference_mode():
+        ref = imgfocus[0].reference_features(x)
+        fb = imgfocus_bf16.fast_features(x.bfloat16(), tokens=False)
+    cos = F.cosine_similarity(fb.keys.float(), ref.keys, dim=-1)          # 2 x 64, per patch
+    assert cos.min() >= 0.999 and (fb.saliency - ref.saliency).abs().max() < 0.05
+
+
+@needs_imgfocus
 @pytest.mark.parametrize("dtype,size", [(torch.bfloat16, 224), (torch.bfloat16, 112), (torch.float32, 112)])
 def test_features_do_not_depend_on_the_batch(imgfocus, imgfocus_bf16, camera_frames, dtype, size):
     """A frame's keys, saliency, [CLS], GeM and keypoints are bit-identical whether it is processed
