@@ -3813,12 +3813,15 @@ def recorded_policies(json_path: Path) -> dict:
 
 def check_same_policy(json_path: Path, key: str, seed: int, policy: dict, recorded: dict, has_rollouts: bool) -> None:
     """A seed's rollouts of an object must all come from one policy: resuming them with another
-    (retrained, or trained on another kind of CPU, whose float sums differ) fails in one line."""
+    (retrained, or trained on another kind of CPU, whose float sums differ) fails in one line, and
+    so does resuming rollouts whose policy was never recorded (written before 05 recorded it)."""
     was = recorded.get((key, seed))
-    if has_rollouts and was is not None and was.get("digest") != policy.get("digest"):
-        raise DVKError(f"{json_path} holds seed {seed}'s rollouts of {key} from policy {was.get('digest')} (epoch "
-                       f"{was.get('epoch')}), but --runs now has {policy.get('digest')} (epoch {policy.get('epoch')}): "
-                       f"evaluate it into other --results, or add --force (it redoes every rollout of this run)")
+    if has_rollouts and (was is None or was.get("digest") != policy.get("digest")):
+        source = ("a policy it did not record (rolled out before 05 recorded policies)" if was is None else
+                  f"policy {was.get('digest')} (epoch {was.get('epoch')})")
+        raise DVKError(f"{json_path} holds seed {seed}'s rollouts of {key} from {source}, but --runs now has "
+                       f"{policy.get('digest')} (epoch {policy.get('epoch')}): evaluate it into other --results, "
+                       f"or add --force (it redoes every rollout of this run)")
 
 
 class ShardPart:

@@ -176,7 +176,8 @@ def test_interrupted_training_resumes_to_the_same_weights(chain, tmp_path):
 def test_a_seed_is_never_resumed_with_another_policy(chain, tmp_path):
     """05 records each seed's policy (weights digest, kept epoch, dtypes) beside its rollouts; a
     rerun whose --runs holds other weights for that seed (retrained, or trained on another kind of
-    CPU) fails in one line before any rollout, instead of mixing two policies in one seed."""
+    CPU) fails in one line before any rollout, instead of mixing two policies in one seed; so does
+    one whose rollouts carry no record (05 cannot tell which policy made them)."""
     res, runs = tmp_path / "results", tmp_path / "runs"
     res.mkdir()
     shutil.copy(chain["results"] / "expert_ceiling.json", res)
@@ -197,6 +198,12 @@ def test_a_seed_is_never_resumed_with_another_policy(chain, tmp_path):
     before = (res / "inter_dvk-mlp.json").read_text()
     line = one_line_error(run("05_evaluate.py", *args, ok=False), "seed 0's rollouts", want["digest"], other, "--force")
     assert "--results" in line and (res / "inter_dvk-mlp.json").read_text() == before     # nothing run or written
+    for f in [res / "inter_dvk-mlp.json", *C.part_files(res / "inter_dvk-mlp.json")]:   # rollouts with no record
+        d = json.loads(f.read_text())
+        for e in d["objects"].values():
+            e.pop("policies", None)
+        f.write_text(json.dumps(d))
+    line = one_line_error(run("05_evaluate.py", *args, ok=False), "a policy it did not record", other)
 
 
 def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
