@@ -133,6 +133,7 @@ def load_seed_policies(args, group, seeds):
                                  f"{meta['references_digest']}) than {args.references} ({refs['backbone']}, "
                                  f"{C.references_digest(refs['reference_features'])}); retrain it: {train} "
                                  f"--references {args.references}")
+        meta["record"] = C.policy_record(model, meta)   # its digest, once per policy (kept beside its rollouts)
         out[s] = (model, meta)
     return out
 
@@ -142,7 +143,6 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
     lockstep; each batch goes into the shard's part file as soon as it ends (a rerun skips it).
     Returns the recorded first rollout (seed 0's yaw 0, keypoints drawn) or None."""
     meta0 = next(iter(policies.values()))[1] if policies else None
-    records = {s: C.policy_record(*policies[s]) for s in policies}     # kept beside each seed's rollouts
     size = meta0["camera_image_size"] if meta0 else 96
     camera = C.recorded_camera(meta0) if meta0 else C.DEFAULT_CAMERA       # the demos' camera
     n_env = max(1, min(args.envs, max(sum(s == t for t, _ in todo) for s, _ in todo)))
@@ -173,7 +173,7 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
                                                  **({"error": r.error} if r.error else {})) for r in rs],
                              dict(env_steps=sum(r.steps for r in rs), wall_s=dt, loop_s=dt, envs=n_env,
                                   vit_s=round(sum(e.seconds for e in vit_cache.values()) - vit0, 2),
-                                  workers=args.workers, pipeline=args.pipeline), records.get(s))
+                                  workers=args.workers, pipeline=args.pipeline), policies[s][1]["record"] if policies else None)
                     n_done += len(batch)
                     bar.update(n_done * cfg["horizon"] - bar.n)     # finished rollouts' unused steps count as done
                     if budget.spend(len(batch)):
@@ -240,9 +240,9 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     mine = [u for _, u in C.shard_of(C.rollout_units(present, cfg["seeds"], cfg["rollouts"], strides), args.shard)]
     rolled_by = {} if args.force else C.recorded_policies(json_path)
     for key, info, policies in plan:            # a seed resumed with another policy fails here, before any work
-        for s, (model, meta) in policies.items():
+        for s, (_, meta) in policies.items():
             if any(u[:2] == (key, s) and u not in done for u in mine):
-                C.check_same_policy(json_path, key, s, C.policy_record(model, meta), rolled_by,
+                C.check_same_policy(json_path, key, s, meta["record"], rolled_by,
                                     any(k == key and t == s for k, t, _ in done))
     part = C.ShardPart(json_path, args.shard, header, fresh=args.force) if plan else None
 
