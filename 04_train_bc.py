@@ -257,9 +257,11 @@ def train(args, budget):
     names = C.demo_objects(args.demos, args.objects) or training_objects(args)   # an .hdf5: its object
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold, args.features)
-    privileged = args.encoder in C.PRIVILEGED_STATES                 # state-mlp: no references needed
-    refs = {"reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0,
-            "grid": 0} if privileged else load_references(args.references, args)
+    privileged = args.encoder in C.PRIVILEGED_STATES
+    # only the frozen-ViT states read stage 03's references (and 02's features); state-mlp and the
+    # image encoders (Scratch-MLP, ...) train without either
+    refs = load_references(args.references, args) if args.encoder in C.VIT_STATES else {
+        "reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0, "grid": 0}
     clustered_on = list(refs["objects"]) if "objects" in refs else []
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
     if held_out:                    # the test mug's own frames chose the references: a leak

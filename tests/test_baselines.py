@@ -15,13 +15,16 @@ METHODS = [("dvk", "mlp"), ("cls", "mlp"), ("cls_gem", "mlp"), ("scratch", "mlp"
 
 @pytest.fixture(scope="module")
 def trained(chain):
-    """Every method trained at --preset tiny on the chain's demos (no rollout checks): {id: log}."""
+    """Every method trained at --preset tiny on the chain's demos (no rollout checks): {id: log}.
+    The image encoders are given a features folder that does not exist: they need no stage 02/03."""
     logs = {}
     for enc, head in METHODS:
         mid = C.method_id(enc, head)
+        vit = enc in C.VIT_STATES
         if mid != "dvk-mlp":                         # the chain trained DVK-MLP (with its rollout check)
+            features = chain["features"] if vit else chain["features"].parent / "no_features_here"
             run("04_train_bc.py", "--preset", "tiny", "--encoder", enc, "--head", head, "--demos", chain["demos"],
-                "--features", chain["features"], "--references", chain["features"] / "references.npz",
+                "--features", features, *(["--references", features / "references.npz"] if vit else []),
                 "--runs", chain["runs"], "--eval-rollouts", 0)
         path = chain["runs"] / f"inter_{mid}_s0" / "train_log.jsonl"
         logs[mid] = [json.loads(line)["loss"] for line in path.read_text().splitlines()]
