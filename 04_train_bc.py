@@ -36,13 +36,13 @@ Presets (an epoch = `steps` gradient steps, robomimic's convention):
 
     python 04_train_bc.py --preset tiny                                    # after 01..03 --preset tiny
     python 04_train_bc.py --preset cpu --benchmark inter                   # Mug D, Pan, Screwdriver
-    python 04_train_bc.py --preset cpu --encoder scratch --head rnn        # Scratch-RNN
+    python 04_train_bc.py --preset cpu --encoder scratch --head rnn        # Scratch-RNN (needs only 01)
     python 04_train_bc.py --preset cpu --encoder cls_gem                   # [CLS]+GeM-MLP (Table III)
     python 04_train_bc.py --preset cpu --references features/refs_M25.npz  # DVK M=25/m=12 (03 --M 25 --m 12)
     python 04_train_bc.py --preset cpu --encoder r3m --weights ~/r3m_50/model.pt
     python 04_train_bc.py --preset paper --benchmark intra --fold 0      # features/references_intra0.npz (03 --fold 0)
     python 04_train_bc.py --preset cpu --seed 1 --eval-rollouts 0          # no rollouts: last epoch kept
-    python 04_train_bc.py --preset cpu --encoder state --grip ce --chunk 10  # state-mlp (needs no 02/03)
+    python 04_train_bc.py --preset cpu --encoder state --grip ce --chunk 10  # state-mlp (needs only 01)
     python 04_train_bc.py --preset cpu --seeds 0 1 2 --shard 2/3           # seed 1 of 3 (a rerun resumes per epoch)
 
 Writes runs/<name>/policy.pt (weights, spec, input normalisation, references, backbone, ViT input
