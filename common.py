@@ -4067,6 +4067,24 @@ def incomplete_notes(entries, label: str = "") -> list:
            ([f"{label}Incomplete (no seed complete yet, not in the averages): {', '.join(none)}."] if none else [])
 
 
+def dtypes_note(results: dict) -> str:
+    """Which matmul dtype each seed's policy computed in, from the per-seed policy records 05 keeps
+    beside the rollouts (seeds can come from machines of different kinds: bf16 where the CPU has
+    it, else fp32); '' when no rollout carries a record."""
+    by_seed = {}
+    for e in results["objects"].values():
+        for s, rec in e.get("policies", {}).items():
+            by_seed.setdefault(int(s), set()).add(rec.get("matmul_dtype", "?"))
+    if not by_seed:
+        return ""
+    seeds = sorted({int(s) for e in results["objects"].values() for s, x in e.get("seeds", {}).items() if x})
+    groups = {}
+    for s in seeds:
+        groups.setdefault("/".join(sorted(by_seed.get(s, {"not recorded"}))), []).append(str(s))
+    return "; policies' matmul dtype: " + ", ".join(
+        f"{d} (seed{'s' * (len(v) > 1)} {', '.join(v)})" for d, v in groups.items())
+
+
 def load_methods(out: Path, bench: str) -> dict:
     """{method: results} of every method evaluated on `bench` in `out`, DVK-MLP first."""
     found = {}
@@ -4165,7 +4183,7 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
                      + "".join(f" {paper_cell(bench, m, role, None)} |" for m in paper))
     lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}"
                      + (f" ({r['train_rollouts']} on a training object)" if "train_rollouts" in r else "")
-                     + f", horizon {r['horizon']}" for m, r in runs.items()]
+                     + f", horizon {r['horizon']}" + dtypes_note(r) for m, r in runs.items()]
     notes = [x for m, r in runs.items() for x in incomplete_notes(r["objects"].values(), f"{method_label(m)}: ")]
     lines += [""] + notes if notes else []         # shards or interrupted runs still to finish
     if "dvk-mlp" in avgs and len(methods) > 1:        # the question: is a gap outside the intervals?

@@ -125,6 +125,28 @@ def test_a_seed_still_running_keeps_the_finished_seeds_in_the_tables(tmp_path):
     assert "out-of-distribution 0/2 against 1/2" in comparison
 
 
+def test_the_comparison_says_which_dtype_each_seeds_policy_computed_in(tmp_path):
+    """Seeds rolled out on machines of different kinds: seed 0's policy record says bf16, seed 1's
+    fp32, seed 2 has rollouts but no record (rolled out before 05 kept them): the line under the
+    comparison table names each, and results without any record say nothing of dtypes."""
+    header = dict(benchmark="inter", method="scratch-mlp", preset="cpu", rollouts=1, horizon=200, seeds=[0, 1, 2])
+    plan = {"a": dict(name="A", folder="a", group="inter", role="test")}
+    json_path = tmp_path / "inter_scratch-mlp.json"
+    part = C.ShardPart(json_path, (1, 1), header, fresh=True)
+    for seed, dtype in ((0, "bf16"), (1, "fp32"), (2, None)):
+        part.add("a", plan["a"], seed, [dict(yaw_deg=0.0, success=seed == 1, steps=9)],
+                 policy=dict(digest=str(seed), epoch=40, matmul_dtype=dtype) if dtype else None)
+    del part
+    results = C.merge_results(json_path, header, plan)
+    assert C.dtypes_note(results) == "; policies' matmul dtype: bf16 (seed 0), fp32 (seed 1), not recorded (seed 2)"
+    C.write_comparison(tmp_path, "inter", {})
+    assert "horizon 200; policies' matmul dtype: bf16 (seed 0), fp32 (seed 1), not recorded (seed 2)" in \
+        (tmp_path / "inter_comparison.md").read_text()
+    for e in results["objects"].values():
+        e.pop("policies")
+    assert C.dtypes_note(results) == ""
+
+
 def test_same_seed_demos_are_byte_identical_sharded_and_resumed(chain, tmp_path):
     """01 again with the same seed, in two pieces: shard 2/2 (the screwdriver alone) stopped after
     one episode, then the whole preset, which finishes the screwdriver from its saved episode. Both
