@@ -28,7 +28,7 @@ Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objec
 
 Reads runs/<benchmark>[<fold>]_<method>_s<seed>/policy.pt. Each batch of E rollouts goes into
 results/<benchmark>_<method>.parts/shard<i>of<n>.json as it ends (a rerun skips finished rollouts;
---force redoes this shard's); after every object, all parts so far are merged into
+--force redoes this shard's, and first takes out its seeds' rollouts from other policies); after every object, all parts so far are merged into
 results/<benchmark>_<method>.json (per object, per seed,
 per rollout: yaw, success, steps, error), .md (the table), _box.png and
 results/<benchmark>_<method>/<group>_<folder>_rollout.png + .gif (first rollout, keypoints drawn;
@@ -78,7 +78,8 @@ def parse_args():
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert as the policy (harness check)")
     p.add_argument("--no-train", action="store_true", help="skip the training objects' rows")
     p.add_argument("--no-test", action="store_true", help="only the training objects' rows (e.g. a recipe check)")
-    p.add_argument("--force", action="store_true", help="re-evaluate rollouts already in the JSON (this shard's)")
+    p.add_argument("--force", action="store_true", help="re-evaluate rollouts already in the JSON (this shard's); "
+                   "rollouts of its seeds by other policies are taken out first (so a stopped rerun resumes without --force)")
     C.add_shard_args(p, "rollouts (object x seed x yaw; each shard writes results/<stem>.parts/, merged into the tables)",
                      "rollouts")
     p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables, "
@@ -244,6 +245,11 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
             if any(u[:2] == (key, s) and u not in done for u in mine):
                 C.check_same_policy(json_path, key, s, meta["record"], rolled_by,
                                     any(k == key and t == s for k, t, _ in done))
+    if args.force:                  # a forced rerun never leaves another policy's rollouts in a seed it redoes
+        gone = C.purge_other_policies(json_path, {(key, s): meta["record"]["digest"] for key, info, policies in plan
+                                                  if "missing" not in info for s, (_, meta) in policies.items()})
+        if gone:
+            print(f"{stem}: --force took out {gone} rollouts of other policies for the seeds it reruns")
     part = C.ShardPart(json_path, args.shard, header, fresh=args.force) if plan else None
 
     # 3. per object: this shard's rollouts not yet done, merged into the results after each object

@@ -3821,7 +3821,29 @@ def check_same_policy(json_path: Path, key: str, seed: int, policy: dict, record
                   f"policy {was.get('digest')} (epoch {was.get('epoch')})")
         raise DVKError(f"{json_path} holds seed {seed}'s rollouts of {key} from {source}, but --runs now has "
                        f"{policy.get('digest')} (epoch {policy.get('epoch')}): evaluate it into other --results, "
-                       f"or add --force (it redoes every rollout of this run)")
+                       f"or add --force (it redoes every rollout of this run; other policies' rollouts of "
+                       f"the seed are taken out first)")
+
+
+def purge_other_policies(json_path: Path, digests: dict) -> int:
+    """--force: take out of results/<stem>.json and every part the rollouts of each (object key,
+    seed) in `digests` that another policy, or an unrecorded one, rolled out, before the rerun
+    begins; so a forced rerun stopped half way leaves the seed incomplete (and resumable without
+    --force), never complete with two policies' rollouts in it. Returns how many it took out."""
+    removed = 0
+    with file_lock(ensure_writable_dir(parts_dir(json_path)) / ".lock"):
+        for p in ([json_path] if Path(json_path).exists() else []) + part_files(json_path):
+            d, changed = load_json(p, rerun_05(p)), False
+            for key, e in d.get("objects", {}).items():
+                records = e.get("policies", {})
+                for s, rs in e.get("seeds", {}).items():
+                    want = digests.get((key, int(s)))
+                    if want is not None and rs and records.get(s, {}).get("digest") != want:
+                        removed, e["seeds"][s], changed = removed + len(rs), [], True
+                        records.pop(s, None)
+            if changed:
+                save_json_atomic(p, d)
+    return removed
 
 
 class ShardPart:

@@ -199,7 +199,9 @@ def test_a_seed_is_never_resumed_with_another_policy(chain, tmp_path):
     """05 records each seed's policy (weights digest, kept epoch, dtypes) beside its rollouts; a
     rerun whose --runs holds other weights for that seed (retrained, or trained on another kind of
     CPU) fails in one line before any rollout, instead of mixing two policies in one seed; so does
-    one whose rollouts carry no record (05 cannot tell which policy made them)."""
+    one whose rollouts carry no record (05 cannot tell which policy made them). --force takes the
+    seed's rollouts by other policies out first: stopped after one rollout, the seed holds that one
+    only, and a rerun without --force finishes it with the new policy."""
     res, runs = tmp_path / "results", tmp_path / "runs"
     res.mkdir()
     shutil.copy(chain["results"] / "expert_ceiling.json", res)
@@ -226,6 +228,18 @@ def test_a_seed_is_never_resumed_with_another_policy(chain, tmp_path):
             e.pop("policies", None)
         f.write_text(json.dumps(d))
     line = one_line_error(run("05_evaluate.py", *args, ok=False), "a policy it did not record", other)
+    # --force stopped after one rollout: the unrecorded rollouts of seed 0 are out, not mixed with the new
+    run("05_evaluate.py", *args, "--force", "--stop-after", 1)
+    objects = {k: e for k, e in json.loads((res / "inter_dvk-mlp.json").read_text())["objects"].items()
+               if "missing" not in e}
+    assert sum(len(e["seeds"].get("0", [])) for e in objects.values()) == 1
+    assert [e["policies"]["0"]["digest"] for e in objects.values() if e["seeds"].get("0")] == [other]
+    assert all("incomplete" in e for e in objects.values())
+    run("05_evaluate.py", *args)                                   # resumes with the same policy, no --force
+    objects = {k: e for k, e in json.loads((res / "inter_dvk-mlp.json").read_text())["objects"].items()
+               if "missing" not in e}
+    assert not any("incomplete" in e for e in objects.values())
+    assert all(e["policies"] == {"0": dict(want, digest=other)} for e in objects.values())
 
 
 def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
