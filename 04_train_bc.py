@@ -10,7 +10,7 @@ again. An MLP pi(s, K(I)) is fitted to the expert actions with the BC loss (pape
 
 with Adam. One training loop serves every method = --encoder x --head (common.BCPolicy):
     encoders  dvk (K(I)); dvk_sub (K(I) refined between patch centres, common.subpatch_offsets); cls, cls_gem (the same ViT's [CLS] / [CLS] ++ GeM-pooled patch tokens,
-              paper Table III; saved by stage 02 too); scratch (robomimic: ResNet-18 + spatial
+              paper Table III; saved by stage 02 too: no stage 03); scratch (robomimic: ResNet-18 + spatial
               softmax (32 keypoints) + linear 64, random 76/84 crops, trained on the demo images);
               sl, dino, r3m (frozen pretrained ResNet-50 + spatial softmax), mvp, vc1, soup (frozen
               MAE ViT-B/16 [CLS]) from local weight files (--weights; they cannot download here);
@@ -165,11 +165,14 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
                                                                   out=args.features),
                       require=("keys", "backbone", "image_size", "grid"))
     made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
+    if args.encoder not in C.KEYPOINT_STATES and "features" not in refs:    # [CLS]: no references; the
+        refs.update(backbone=made[0], image_size=made[1], grid=made[2],        # first object's features
+                    features=f"{args.features / folder}.npz")                 # name the ViT for all
     want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
     if made != want:
         raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
-                         f"({made[2]}x{made[2]} grid) but {args.references} was clustered from {want[0]} at "
-                         f"{want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
+                         f"({made[2]}x{made[2]} grid) but {refs.get('features', args.references)} comes from "
+                         f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
     if len(demo["actions"]) != len(feat["keys"]) or C.recorded_camera(feat) != C.camera_view(demo):
         redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
         raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames ({C.camera_view(demo)} camera) but "
@@ -258,9 +261,9 @@ def train(args, budget):
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold, args.features)
     privileged = args.encoder in C.PRIVILEGED_STATES
-    # only the frozen-ViT states read stage 03's references (and 02's features); state-mlp and the
-    # image encoders (Scratch-MLP, ...) train without either
-    refs = load_references(args.references, args) if args.encoder in C.VIT_STATES else {
+    # only DVK's keypoints read stage 03's references; [CLS] and [CLS]+GeM read stage 02's global
+    # token alone; state-mlp and the image encoders (Scratch-MLP, ...) train without either
+    refs = load_references(args.references, args) if args.encoder in C.KEYPOINT_STATES else {
         "reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0, "grid": 0}
     clustered_on = list(refs["objects"]) if "objects" in refs else []
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]

@@ -125,7 +125,7 @@ def load_seed_policies(args, group, seeds):
             how = (f"{C.command('03_cluster_references.py', args.preset, M=M, m=m, out=refs_mm)} && "
                    f"{train} --references {refs_mm}")
         model, meta = C.load_policy(path, how)
-        if args.references is not None and meta["encoder"] in C.VIT_STATES:
+        if args.references is not None and meta["encoder"] in C.KEYPOINT_STATES:
             refs = C.load_npz(args.references, C.command("03_cluster_references.py", args.preset, out=args.references),
                               require=("reference_features", "backbone"))
             if (str(refs["backbone"]), C.references_digest(refs["reference_features"])) != (

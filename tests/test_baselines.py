@@ -16,7 +16,8 @@ METHODS = [("dvk", "mlp"), ("cls", "mlp"), ("cls_gem", "mlp"), ("scratch", "mlp"
 @pytest.fixture(scope="module")
 def trained(chain):
     """Every method trained at --preset tiny on the chain's demos (no rollout checks): {id: log}.
-    The image encoders are given a features folder that does not exist: they need no stage 02/03."""
+    The image encoders are given a features folder that does not exist (they need no stage 02/03),
+    the [CLS] ones a references file that does not exist (they read stage 02's token alone)."""
     logs = {}
     for enc, head in METHODS:
         mid = C.method_id(enc, head)
@@ -24,7 +25,7 @@ def trained(chain):
         if mid != "dvk-mlp":                         # the chain trained DVK-MLP (with its rollout check)
             features = chain["features"] if vit else chain["features"].parent / "no_features_here"
             run("04_train_bc.py", "--preset", "tiny", "--encoder", enc, "--head", head, "--demos", chain["demos"],
-                "--features", features, *(["--references", features / "references.npz"] if vit else []),
+                "--features", features, "--references", features / "no_references_here.npz",
                 "--runs", chain["runs"], "--eval-rollouts", 0)
         path = chain["runs"] / f"inter_{mid}_s0" / "train_log.jsonl"
         logs[mid] = [json.loads(line)["loss"] for line in path.read_text().splitlines()]
