@@ -233,13 +233,12 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
         meta = next(iter(policies.values()))[1] if policies else {}
         header.update(matmul_dtype=meta.get("matmul_dtype", C.MATMUL_DTYPE_DEFAULT),
                       **({"vit_dtype": meta.get("vit_dtype", "bf16")} if meta.get("encoder") in C.VIT_STATES else {}))
-    done = {} if args.force else C.finished_rollouts(json_path, config)      # a broken JSON fails here, first
+    done, rolled_by = ({}, {}) if args.force else C.finished_rollouts(json_path, config)   # a broken JSON fails here
     strips = C.ensure_writable_dir(out / stem)
     present = [key for key, info, _ in plan if "missing" not in info]
     stride = C.rollout_stride(cfg["rollouts"], cfg["train_rollouts"])
     strides = {key: stride for key, info, _ in plan if info["role"] == "train"}
     mine = [u for _, u in C.shard_of(C.rollout_units(present, cfg["seeds"], cfg["rollouts"], strides), args.shard)]
-    rolled_by = {} if args.force else C.recorded_policies(json_path)
     for key, info, policies in plan:            # a seed resumed with another policy fails here, before any work
         for s, (_, meta) in policies.items():
             if any(u[:2] == (key, s) and u not in done for u in mine):

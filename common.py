@@ -3785,31 +3785,23 @@ def rollout_stride(n: int, n_train: int | None) -> int:
     return n // n_train
 
 
-def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> dict:
-    """{(key, seed, j): rollout dict} of every rollout already in results/<stem>.json (unless not
-    with_json) and its parts made with this config (rollouts, horizon); parts are read after the
-    JSON, older first, so a later rerun (--force) wins."""
-    done = {}
+def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> tuple[dict, dict]:
+    """What results/<stem>.json (unless not with_json) and its parts made with this config
+    (rollouts, horizon) already hold: ({(key, seed, j): rollout dict}, {(key, seed): the policy
+    record that rolled them out}). Parts are read after the JSON, older first, so a later rerun
+    (--force) wins."""
+    done, records = {}, {}
     sources = ([json_path] if with_json and Path(json_path).exists() else []) + part_files(json_path)
     for p in sources:
         d = load_json(p, rerun_05(p))
         if {k: d.get(k) for k in config} != config:
             continue
         for key, e in d.get("objects", {}).items():
+            records.update({(key, int(s)): r for s, r in e.get("policies", {}).items()})
             for s, rs in e.get("seeds", {}).items():
                 for r in rs:
                     done[key, int(s), yaw_index(r["yaw_deg"], config["rollouts"])] = r
-    return done
-
-
-def recorded_policies(json_path: Path) -> dict:
-    """{(key, seed): policy record} of the rollouts already in results/<stem>.json and its parts."""
-    out = {}
-    sources = ([json_path] if Path(json_path).exists() else []) + part_files(json_path)
-    for p in sources:
-        for key, e in load_json(p, rerun_05(p)).get("objects", {}).items():
-            out.update({(key, int(s)): r for s, r in e.get("policies", {}).items()})
-    return out
+    return done, records
 
 
 def check_same_policy(json_path: Path, key: str, seed: int, policy: dict, recorded: dict, has_rollouts: bool) -> None:
@@ -3912,7 +3904,7 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
             objects[key] = {**objects.get(key, {}), **info}
             if "missing" not in info:
                 objects[key].pop("missing", None)
-        done = finished_rollouts(json_path, config, with_json=same)
+        done, _ = finished_rollouts(json_path, config, with_json=same)
         seeds = sorted(set(header["seeds"]) | {s for _, s, _ in done})   # no seed's rollouts are dropped
         asked = {key for key, info in plan.items() if "missing" not in info}   # this run's objects: header's seeds
         asked_seeds = set(header["seeds"])
