@@ -57,7 +57,8 @@ def parse_args():
     p.add_argument("--seed", type=int, default=0, help="seed of yaws, placements and expert noise")
     p.add_argument("--camera", choices=sorted(C.CAMERAS), default=C.DEFAULT_CAMERA, help="the policy camera "
                    "(common.CAMERAS); recorded in the demos, and 03-05 render through the same one")
-    p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists (with --ceiling: remeasure objects already in the JSON)")
+    p.add_argument("--force", action="store_true", help="recollect objects whose .npz already exists (with --ceiling: remeasure objects already in the JSON, "
+                   "also where it holds more yaws)")
     p.add_argument("--dart", type=float, default=0.0, help="DART: std of Gaussian noise added to the executed "
                    "dx, dy, dz while the grip is not closing (action units; 0.1 = 5 mm per step); the recorded label stays the "
                    "expert's clean action")
@@ -191,15 +192,18 @@ def contact_sheet(arrays: dict, path: Path, episodes: int = 4, per_episode: int 
 def measure_ceiling(names: list[str], n_yaws: int, out_dir: Path, seed: int, force: bool = False) -> None:
     """Expert success over n_yaws evenly spaced yaws per object (no noise, up to 6 rehearsed
     pinches per yaw): the best a policy trained on these demos can expect; 05_evaluate.py prints it
-    beside every result. Resumable: objects already in the JSON (same yaw count) are skipped
-    unless force. An object without any pinch gets rate 0 and the reason."""
+    beside every result. Resumable: objects already in the JSON over as many yaws or more are
+    skipped unless force, so a smaller sweep (the tiny Quick start's 2 yaws) never replaces the
+    benchmark's 50-yaw ceiling. An object without any pinch gets rate 0 and the reason."""
     path = out_dir / "expert_ceiling.json"
     table = json.loads(path.read_text()) if path.exists() else {}
     yaws = np.arange(n_yaws) * 360.0 / n_yaws
     for name in names:
         folder = C.resolve_object(name).name
-        if not force and len(table.get(folder, {}).get("yaws_deg", [])) == n_yaws:
-            print(f"{C.display_name(folder):>12}: in {path} already, skipping (pass --force to remeasure)")
+        have = len(table.get(folder, {}).get("yaws_deg", []))
+        if not force and have >= n_yaws:
+            print(f"{C.display_name(folder):>12}: in {path} already over {have} yaws, skipping "
+                  f"(pass --force to remeasure)")
             continue
         env = C.make_env(name, render=False, seed=seed)
         t0, kinds, turns, reason = time.time(), [], [], None

@@ -97,6 +97,12 @@ def test_object_without_a_pinch_ends_in_one_line(tmp_path):
                "--results", tmp_path / "r", env=env)
     entry = json.loads((tmp_path / "r" / "expert_ceiling.json").read_text())["Flat_Plate"]
     assert entry["rate"] == 0.0 and "no top-down pinch" in entry["reason"]
+    # a smaller sweep (the tiny Quick start's) keeps a larger one already measured; a larger one replaces it
+    for n, kept in ((1, 2), (3, 3)):
+        run_script("01_collect_demos.py", "--ceiling", "--objects", "Flat_Plate", "--ceiling-yaws", n,
+                   "--results", tmp_path / "r", env=env)
+        entry = json.loads((tmp_path / "r" / "expert_ceiling.json").read_text())["Flat_Plate"]
+        assert len(entry["yaws_deg"]) == kept, (n, entry["yaws_deg"])
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
