@@ -32,7 +32,8 @@ Writes demos/<folder>.npz:
 and demos/<folder>_contact.png, a contact sheet of demo frames. Until an object is finished, its
 episodes so far are in demos/<folder>.episodes/ (an interrupted run continues from them and writes
 the same bytes as an uninterrupted one: same seed and preset, same file). --ceiling writes
-results/expert_ceiling.json instead: the benchmark's ceiling, printed beside every result.
+results/expert_ceiling.json instead (results/tiny/ for --preset tiny): the benchmark's ceiling, printed
+beside every result.
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ def parse_args():
                    "height without jitter (default: jittered by +-2 mm and a few cm of hover)")
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
-    p.add_argument("--results", type=Path, default=Path("results"), help="where --ceiling writes its JSON")
+    p.add_argument("--results", type=Path, help="where --ceiling writes its JSON; default results/ (tiny: results/tiny/)")
     # demonstration files (common.py "Demonstration files"): a person's demos, robomimic's HDF5 layout
     p.add_argument("--teleop", choices=["keyboard", "spacemouse"], help="a person drives the arm (robosuite.devices) "
                    "watching the camera; lifts are appended to <out>/<folder>.npz with source=teleop")
@@ -74,7 +75,9 @@ def parse_args():
     C.add_shard_args(p, "objects (each object's seed is fixed by its place in the whole list)", "episodes")
     p.add_argument("--export-hdf5", nargs="?", const="", metavar="PATH", help="also write each npz as robomimic "
                    "HDF5 beside it (<out>/<folder>.hdf5, or PATH for one object); an existing npz is not recollected")
-    return p.parse_args()
+    args = p.parse_args()
+    args.results = args.results or C.default_results(args.preset)
+    return args
 
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,

@@ -33,7 +33,8 @@ results/<benchmark>_<method>.json (per object, per seed,
 per rollout: yaw, success, steps, error), .md (the table), _box.png and
 results/<benchmark>_<method>/<group>_<folder>_rollout.png + .gif (first rollout, keypoints drawn;
 Fig. 3); then results/<benchmark>_comparison.md, results/ablation.md, <benchmark>_delta.png (Fig. 4)
-and <benchmark>_box_all.png (Fig. 5).
+and <benchmark>_box_all.png (Fig. 5). results/ is --results; the tiny preset's default is
+results/tiny/ (git-ignored), away from the committed results.
 """
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def parse_args():
                    "(<encoder>-<head>: dvk-mlp, scratch-mlp, scratch-rnn, cls-mlp, clsgem-mlp, dvk-mlp-M25m12, ...)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="folder of runs/<name>/policy.pt")
     p.add_argument("--references", type=Path, help="check the policies were trained on this references.npz")
-    p.add_argument("--results", type=Path, default=Path("results"), help="output folder")
+    p.add_argument("--results", type=Path, help="output folder; default results/ (tiny: results/tiny/, git-ignored)")
     p.add_argument("--ceiling", type=Path, help="expert ceiling JSON; default <results>/expert_ceiling.json")
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert as the policy (harness check)")
     p.add_argument("--no-train", action="store_true", help="skip the training objects' rows")
@@ -84,7 +85,9 @@ def parse_args():
                      "rollouts")
     p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables, "
                    "under the R, R_train, horizon and seeds they were run with")
-    return p.parse_args()
+    args = p.parse_args()
+    args.results = args.results or C.default_results(args.preset)
+    return args
 
 
 def groups_of(args, method) -> list[dict]:

@@ -228,6 +228,12 @@ PRESETS = {
 # (the paper clusters all J images; every 8th keeps the paper bag near 1M x 384).
 
 
+def default_results(preset: str) -> Path:
+    """Where 01 --ceiling and 05 write when --results is not given: the tiny smoke run keeps to
+    results/tiny/ (git-ignored), so it never lands beside, or over, the committed results."""
+    return Path("results") / "tiny" if preset == "tiny" else Path("results")
+
+
 # ---------------------------------------------------------------------------------------------
 # Demonstration files: npz <-> robomimic HDF5, teleoperation (01_collect_demos.py --teleop,
 # --export-hdf5; stages 02 and 04 read either file through load_demos)

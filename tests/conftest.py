@@ -19,9 +19,10 @@ if "DVK_ASSETS" not in os.environ and (ROOT.parent / "shared" / "gso").is_dir():
     os.environ["DVK_ASSETS"] = str(ROOT.parent / "shared" / "gso")
 
 
-def run_script(script, *args, ok=True, env=None, timeout=900):
-    """Run a stage script as a user would (env: extra environment variables); with ok=True it must exit 0."""
-    r = subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT, capture_output=True,
+def run_script(script, *args, ok=True, env=None, timeout=900, cwd=ROOT):
+    """Run a stage script as a user would (env: extra environment variables; cwd: the folder it runs in);
+    with ok=True it must exit 0."""
+    r = subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=cwd, capture_output=True,
                        text=True, timeout=timeout, env={**os.environ, **(env or {})})
     if ok:
         assert r.returncode == 0, f"{script} failed:\n{r.stdout[-1500:]}\n{r.stderr[-3000:]}"

@@ -103,6 +103,11 @@ def test_object_without_a_pinch_ends_in_one_line(tmp_path):
                    "--results", tmp_path / "r", env=env)
         entry = json.loads((tmp_path / "r" / "expert_ceiling.json").read_text())["Flat_Plate"]
         assert len(entry["yaws_deg"]) == kept, (n, entry["yaws_deg"])
+    # without --results the tiny preset writes to results/tiny/, never over the committed results/
+    run_script("01_collect_demos.py", "--ceiling", "--preset", "tiny", "--objects", "Flat_Plate", "--ceiling-yaws", 1,
+               env=env, cwd=tmp_path)
+    assert (tmp_path / "results" / "tiny" / "expert_ceiling.json").exists()
+    assert not (tmp_path / "results" / "expert_ceiling.json").exists()
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
