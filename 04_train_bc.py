@@ -169,10 +169,11 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
         refs.update(backbone=made[0], image_size=made[1], grid=made[2],        # first object's features
                     features=f"{args.features / folder}.npz")                 # name the ViT for all
     want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
-    if made != want:
+    if made != want:                               # [CLS] has no references: only re-extracting applies
+        redo = "re-extract or re-cluster" if args.encoder in C.KEYPOINT_STATES else "re-extract"
         raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
                          f"({made[2]}x{made[2]} grid) but {refs.get('features', args.references)} comes from "
-                         f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); re-extract or re-cluster so they agree")
+                         f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); {redo} so they agree")
     if len(demo["actions"]) != len(feat["keys"]) or C.recorded_camera(feat) != C.camera_view(demo):
         redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
         raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames ({C.camera_view(demo)} camera) but "

@@ -120,6 +120,24 @@ def test_training_on_features_of_another_backbone(chain, tmp_path):
     one_line_error(r, "dinov2_vits14_imgfocus", "dino_vits8", "re-extract or re-cluster")
 
 
+def test_cls_training_on_objects_of_two_backbones(chain, tmp_path):
+    """[CLS]-MLP reads no references: the first object's features name the ViT, and an object
+    extracted by another one ends in a line that asks to re-extract (there is nothing to re-cluster)."""
+    feats = tmp_path / "features"
+    feats.mkdir()
+    for i, src in enumerate(sorted(chain["features"].glob("*.npz"))):
+        if src.name == "references.npz":
+            continue
+        f = dict(np.load(src))
+        if i:                                          # the second object: another backbone's features
+            f["backbone"] = np.str_("dino_vits8")
+        np.savez(feats / src.name, **f)
+    r = run("04_train_bc.py", "--preset", "tiny", "--encoder", "cls", "--demos", chain["demos"], "--features", feats,
+            "--references", tmp_path / "none.npz", "--runs", tmp_path, ok=False)
+    line = one_line_error(r, "dinov2_vits14_imgfocus", "dino_vits8", "re-extract so they agree")
+    assert "re-cluster" not in line
+
+
 def test_intra_references_clustered_on_the_held_out_mug(chain, tmp_path):
     """The tiny references were clustered on Mug D and the screwdriver; fold 3 holds Mug D out, so
     training fold 3 on them would let the test mug choose the keypoints."""
