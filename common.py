@@ -1647,9 +1647,11 @@ def linear_add(x, w, b, residual):
 # oneDNN's bf16 kernel for the K = 1536 linear (fc2) accumulates in another order for 33..383 rows
 # than for <= 32 or >= 384 rows (tests/bench_vision.py --invariance scans M), so a frame's fc2
 # output would depend on how many frames share the call. Calls in that range run as chunks of 32
-# rows (bf16, up to 128 rows) or zero-padded to 384 rows: both give the >= 384-row kernel's
-# numbers. A batch of 1 at 224 px (257 rows) pays ~2x for its fc2 (~+10% per frame), batches of
-# 2 and more at 224 px nothing.
+# rows (bf16, up to 128 rows; the last chunk zero-padded to 32 too: on an AVX512-BF16 CPU without
+# AMX a 1-row call takes another kernel, whose sums round differently where a bf16 result sits on a
+# tie, e.g. row 65 of a lone 112 px frame) or zero-padded to 384 rows: both give the >= 384-row
+# kernel's numbers. A batch of 1 at 224 px (257 rows) pays ~2x for its fc2 (~+10% per frame),
+# batches of 2 and more at 224 px nothing.
 FC2_MIN_ROWS, FC2_SMALL_ROWS = 384, 32
 
 
@@ -1659,8 +1661,9 @@ def linear_add_rows(x, w, b, residual):
     if not FC2_SMALL_ROWS < M < FC2_MIN_ROWS:
         return linear_add(x, w, b, residual)
     if M <= 4 * FC2_SMALL_ROWS and x.dtype == torch.bfloat16:   # faster than padding so few rows
-        c = FC2_SMALL_ROWS                                        # (float32's small-row kernel differs)
-        return torch.cat([linear_add(x[i:i + c], w, b, residual[i:i + c]) for i in range(0, M, c)])
+        c, tail = FC2_SMALL_ROWS, -M % FC2_SMALL_ROWS               # (float32's small-row kernel differs);
+        x, residual = F.pad(x, (0, 0, 0, tail)), F.pad(residual, (0, 0, 0, tail))   # every call c rows
+        return torch.cat([linear_add(x[i:i + c], w, b, residual[i:i + c]) for i in range(0, M + tail, c)])[:M]
     pad = FC2_MIN_ROWS - M
     return linear_add(F.pad(x, (0, 0, 0, pad)), w, b, F.pad(residual, (0, 0, 0, pad)))[:M]
 
