@@ -89,6 +89,10 @@ def ensure_writable_dir(path: Path) -> Path:
     return path
 
 
+UMASK = os.umask(0o022)                   # read once (os.umask can only be read by setting it)
+os.umask(UMASK)
+
+
 def write_atomic(path: Path, write) -> None:
     """Call write(tmp_path) on a temporary file beside `path`, then rename it into place: an
     interrupted run never leaves a half file that a later stage would read."""
@@ -98,6 +102,7 @@ def write_atomic(path: Path, write) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~UMASK)       # mkstemp makes it 0600; an output gets open()'s usual mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -3898,11 +3903,14 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
         same = {k: old.get(k) for k in config} == config       # other seeds: theirs are kept, the table shows header's
         objects = {k: {f: v for f, v in e.items() if f not in ("seeds", "incomplete", "complete_seeds")}
                    for k, e in (old.get("objects", {}) if same else {}).items()}
-        timing, extra = {}, {}
+        timing, extra, part_dtypes = {}, {}, {}
         for p in part_files(json_path):
             d = load_json(p, rerun_05(p))
             if {k: d.get(k) for k in config} == config:
-                extra.update({k: v for k, v in d.items() if k != "objects"})      # e.g. the dtypes
+                extra.update({k: v for k, v in d.items() if k not in ("objects", *DTYPE_FIELDS)})
+                for f in DTYPE_FIELDS:
+                    if f in d:
+                        part_dtypes.setdefault(f, set()).add(d[f])
                 for key, e in d["objects"].items():
                     objects.setdefault(key, {f: v for f, v in e.items() if f not in ("seeds", "timing")})
                     if e.get("policies"):                                         # each seed's policy
@@ -3935,10 +3943,28 @@ def merge_results(json_path: Path, header: dict, plan: dict) -> dict:
             if key in timing:
                 e["timing"] = merge_timing(timing[key])
         results = {**(old if same else {}), **extra, **header, "objects": objects}
+        results.update(merged_dtypes(objects, part_dtypes, results))
         if "train_rollouts" not in header:                  # this run evaluates all R on the training objects
             results.pop("train_rollouts", None)
         save_json_atomic(json_path, results)
     return results
+
+
+DTYPE_FIELDS = ("matmul_dtype", "vit_dtype")
+
+
+def merged_dtypes(objects: dict, part_dtypes: dict, results: dict) -> dict:
+    """The results' top-level dtype fields, whatever order the parts are read in: from the per-seed
+    policy records where the rollouts carry them (a part's own header is its last run's, not its
+    every seed's), else from the parts' headers; one value where all agree, else 'mixed' (the line
+    under the comparison table then names each seed's)."""
+    out = {}
+    for f in DTYPE_FIELDS:
+        found = {rec[f] for e in objects.values() for rec in e.get("policies", {}).values() if f in rec}
+        found = found or part_dtypes.get(f, set()) or ({results[f]} if f in results else set())
+        if found:
+            out[f] = found.pop() if len(found) == 1 else "mixed"
+    return out
 
 
 def merge_timing(ts: list[dict]) -> dict:

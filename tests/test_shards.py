@@ -3,7 +3,9 @@ disjoint parts whose merged results equal an unsharded run, interrupted runs (--
 time limit would) continue to the same files, same-seed demos are byte-identical, and the matmul
 dtype is an option recorded in the outputs. Uses the tiny chain (conftest.py: `chain`)."""
 import json
+import os
 import shutil
+import time
 import zipfile
 
 import numpy as np
@@ -145,6 +147,31 @@ def test_the_comparison_says_which_dtype_each_seeds_policy_computed_in(tmp_path)
     for e in results["objects"].values():
         e.pop("policies")
     assert C.dtypes_note(results) == ""
+
+
+def test_merged_dtype_fields_do_not_depend_on_which_part_was_written_last(tmp_path):
+    """Two parts, seed 0 rolled out in bf16 and seed 1 in fp32: the merged JSON's top-level dtype
+    says 'mixed' whichever part is newer (a clean clone gives the parts arbitrary mtimes); with
+    seed 1 in bf16 too it says bf16. Its files get the umask's mode, not mkstemp's 0600."""
+    plan = {"a": dict(name="A", folder="a", group="inter", role="test")}
+    for dtype1, want in (("fp32", "mixed"), ("bf16", "bf16")):
+        out = tmp_path / dtype1
+        json_path = out / "inter_scratch-mlp.json"
+        for i, (seed, dtype) in enumerate(((0, "bf16"), (1, dtype1))):
+            header = dict(benchmark="inter", method="scratch-mlp", preset="cpu", rollouts=1, horizon=200,
+                          seeds=[seed], matmul_dtype=dtype)
+            part = C.ShardPart(json_path, (i + 1, 2), header, fresh=True)
+            part.add("a", plan["a"], seed, [dict(yaw_deg=0.0, success=True, steps=9)],
+                     policy=dict(digest=str(seed), epoch=40, matmul_dtype=dtype))
+            del part
+        header = dict(benchmark="inter", method="scratch-mlp", preset="cpu", rollouts=1, horizon=200, seeds=[0, 1])
+        parts = sorted(C.parts_dir(json_path).glob("shard*.json"))
+        for newest in parts:                                  # each part the newest in turn
+            os.utime(newest, (time.time() + 10, time.time() + 10))
+            assert C.merge_results(json_path, header, plan)["matmul_dtype"] == want
+            os.utime(newest, (time.time() - 10, time.time() - 10))
+        mode = os.stat(json_path).st_mode & 0o777
+        assert mode == 0o666 & ~C.UMASK and mode & 0o044 == 0o044 & ~C.UMASK
 
 
 def test_same_seed_demos_are_byte_identical_sharded_and_resumed(chain, tmp_path):
