@@ -3954,14 +3954,14 @@ DTYPE_FIELDS = ("matmul_dtype", "vit_dtype")
 
 
 def merged_dtypes(objects: dict, part_dtypes: dict, results: dict) -> dict:
-    """The results' top-level dtype fields, whatever order the parts are read in: from the per-seed
-    policy records where the rollouts carry them (a part's own header is its last run's, not its
-    every seed's), else from the parts' headers; one value where all agree, else 'mixed' (the line
-    under the comparison table then names each seed's)."""
+    """The results' top-level dtype fields, whatever order the parts are read in: every value the
+    per-seed policy records and the parts' headers name (a part's header is its last run's, and
+    seeds rolled out before 05 kept records have none); one value where all agree, else 'mixed'
+    (the line under the comparison table then names each seed's)."""
     out = {}
     for f in DTYPE_FIELDS:
         found = {rec[f] for e in objects.values() for rec in e.get("policies", {}).values() if f in rec}
-        found = found or part_dtypes.get(f, set()) or ({results[f]} if f in results else set())
+        found = found | part_dtypes.get(f, set()) or ({results[f]} if f in results else set())
         if found:
             out[f] = found.pop() if len(found) == 1 else "mixed"
     return out
