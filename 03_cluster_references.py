@@ -54,6 +54,8 @@ def parse_args():
     p.add_argument("--m", type=int, default=C.M_KEEP, help="m: reference features kept, the most voted (paper: 50)")
     p.add_argument("--tau", type=float, default=C.TAU, help="tau: vote threshold on min-max normalised saliency (Amir et al.)")
     p.add_argument("--every", type=int, help="use every k-th frame of each object for the bag; default: the preset's")
+    p.add_argument("--first-frames", type=int, help="instead of --every: the bag holds the first N frames of each "
+                   "episode only (the scene before the arm comes near the object)")
     p.add_argument("--iters", type=int, default=20, help="K-Means Lloyd iterations (at most)")
     p.add_argument("--seed", type=int, default=0, help="K-Means seed (k-means++ draws)")
     C.add_matmul_dtype_arg(p)
@@ -132,10 +134,13 @@ def check_same_extraction(feats: list[dict]) -> tuple[str, int, int]:
     return str(made[0][0]), int(made[0][1]), int(made[0][2])
 
 
-def bag_of_features(feats: list[dict], every: int):
-    """Every k-th frame of each object: keys (J*N*N) x 384 float16, saliency J x N*N float32."""
-    keys = np.concatenate([f["keys"][::every] for f in feats])                # J x N x N x 384
-    sal = np.concatenate([f["saliency"][::every] for f in feats])             # J x N x N
+def bag_of_features(feats: list[dict], every: int, first_frames: int | None = None):
+    """Every k-th frame of each object (or the first_frames of each episode): keys (J*N*N) x 384
+    float16, saliency J x N*N float32."""
+    rows = [np.concatenate([np.arange(s, min(s + first_frames, e)) for s, e in zip(f["episode_starts"][:-1], f["episode_starts"][1:])])
+            if first_frames else slice(None, None, every) for f in feats]
+    keys = np.concatenate([f["keys"][r] for f, r in zip(feats, rows)])        # J x N x N x 384
+    sal = np.concatenate([f["saliency"][r] for f, r in zip(feats, rows)])     # J x N x N
     J = len(keys)
     return torch.from_numpy(keys.reshape(-1, keys.shape[-1])), torch.from_numpy(sal.reshape(J, -1).astype(np.float32))
 
@@ -252,9 +257,9 @@ def main():
     args.out = args.out or C.default_references(args.benchmark, args.fold, args.features)
     folders = [C.known_folder(n) for n in names]
     every = args.every or C.PRESETS[args.preset]["cluster_every"]
-    if every < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
-        raise C.DVKError(f"need --every >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
-                         f"M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
+    if every < 1 or (args.first_frames or 1) < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
+        raise C.DVKError(f"need --every >= 1, --first-frames >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
+                         f"first-frames={args.first_frames}, M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
     if args.census:
         census(args, names)
         return
@@ -273,10 +278,11 @@ def main():
     figures = C.ensure_writable_dir(args.figures or args.out.parent / ("figures" + (f"_intra{args.fold}" if intra else "")))
 
     # 3. K-Means on the bag of features (paper Sec. IV, steps 1-3)
-    x, sal = bag_of_features(feats, every)                    # (J*N*N) x 384 f16, J x N*N
+    x, sal = bag_of_features(feats, every, args.first_frames)  # (J*N*N) x 384 f16, J x N*N
     J = len(sal)
     res, sizes, seconds = cluster(x, args.M, args.iters, args.seed, J, N)
-    print(f"K-Means: {len(x)} vectors x {x.shape[1]} ({J} frames, every {every}), M={args.M}: "
+    bag = f"the first {args.first_frames} of each episode" if args.first_frames else f"every {every}"
+    print(f"K-Means: {len(x)} vectors x {x.shape[1]} ({J} frames, {bag}), M={args.M}: "
           f"{res.iterations} iterations in {seconds:.1f} s, inertia {res.inertia:.1f}")
 
     # 4. saliency vote: keep the m most voted clusters (Amir et al.; paper Sec. IV)
@@ -291,6 +297,7 @@ def main():
                       M=np.int64(args.M), m=np.int64(args.m), tau=np.float64(args.tau),
                       backbone=np.str_(backbone), grid=np.int64(N), image_size=np.int64(image_size),
                       objects=np.array(folders), frames=np.int64(J), every=np.int64(every),
+                      first_frames=np.int64(args.first_frames or 0),
                       inertia=np.float64(res.inertia), kmeans_seconds=np.float64(seconds), seed=np.int64(args.seed),
                       matmul_dtype=np.str_(C.matmul_dtype_name()))
     print(f"wrote {args.out}")

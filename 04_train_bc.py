@@ -106,6 +106,8 @@ def parse_args():
                    "steps (s_t - s_(t-j), j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
     p.add_argument("--history-of", choices=list(C.HISTORY_OF), default="gripper", help="--history of the gripper's "
                    "two joints (whether they still close) or of the whole proprio (shows the arm's last action too)")
+    p.add_argument("--first-frame", action="store_true", help="also the visual state of the episode's first frame "
+                   "(the object seen before the arm comes near; it does not move until grasped); not for image encoders")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
@@ -280,6 +282,7 @@ def train(args, budget):
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
+                **({"first_frame": True} if args.first_frame else {}),
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
@@ -291,6 +294,10 @@ def train(args, budget):
     if args.history > 1 and args.head != "mlp":
         raise C.DVKError("--history is for the MLP head (the RNN keeps its own memory)")
     S = C.with_history(S, starts, args.history, C.HISTORY_OF[args.history_of])     # T x (9 + (K-1) c)
+    if args.first_frame:
+        if image:
+            raise C.DVKError("--first-frame adds the first frame's visual state: not for image encoders (scratch, r3m, ...)")
+        X = C.with_first_frame(X, starts)                                          # T x 2D
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)

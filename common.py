@@ -2959,6 +2959,15 @@ def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.T
     return torch.cat([proprio] + [proprio[:, c] - proprio[torch.maximum(t - j, first)][:, c] for j in range(1, K)], 1)
 
 
+def with_first_frame(states, starts) -> torch.Tensor:
+    """T x D states -> T x 2D: each frame's state beside its episode's first frame's (04 --first-frame).
+    The object stays put until it is grasped, and at the first frame the arm is far from it: there
+    the keypoints read its pose best, the approaching hand hides it later (tests/probe_keypoints.py
+    --offset measures both)."""
+    first = torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))               # T: first frame of its episode
+    return torch.cat([states, states[first]], 1)
+
+
 def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
     """checks.json (per check: epoch, lifts k/n per object, Wilson interval) and checks.png
     (success vs epoch per training object, 95% intervals, the kept epoch marked)."""
@@ -3056,10 +3065,12 @@ class LivePolicy:
         self.train_folders = list(train_objects)              # state-mlp's one-hot order
         self.chunk, self.history = model.spec.get("chunk", 1), model.spec.get("history", 1)
         self.history_cols = list(history_columns(model.spec))
-        self.state, self.count, self.envs, self.chunks, self.past = {}, {}, {}, {}, {}
+        self.first_frame = model.spec.get("first_frame", False)
+        self.state, self.count, self.envs, self.chunks, self.past, self.first = {}, {}, {}, {}, {}, {}
 
     def reset(self, slot, env, yaw):
         self.state[slot], self.count[slot], self.envs[slot], self.chunks[slot] = None, 0, env, []
+        self.first[slot] = None                               # this rollout's first visual state (--first-frame)
         self.past[slot] = []                                  # this rollout's earlier proprio (--history)
         if self.privileged:
             self.folders = {**getattr(self, "folders", {}), slot: env.geometry.folder}
@@ -3091,6 +3102,11 @@ class LivePolicy:
         else:
             images = np.stack([image_from_obs(o) for o in obs_list])
             obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
+        if self.first_frame:              # B x 2D: beside this rollout's first state (with_first_frame)
+            for j, i in enumerate(slots):
+                if self.first[i] is None:
+                    self.first[i] = obs[j].clone()
+            obs = torch.cat([obs, torch.stack([self.first[i] for i in slots])], 1)
         s = torch.as_tensor(np.stack([proprio_from_obs(o) for o in obs_list]))  # B x 9
         if self.history > 1:              # B x (9 + (K-1) c): with_history of this rollout's last K frames
             rows = []

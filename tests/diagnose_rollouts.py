@@ -2,6 +2,12 @@
 the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point).
 
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
+    python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" --yaw-noise 19
+
+--yaw-noise / --xy-noise (state-mlp only) give the policy the object's pose misread by a fixed error per
+rollout, drawn from a normal of that std (deg, mm; per rollout, as a keypoint reading is wrong at a
+given view rather than from step to step): how well the pose must be read for BC to lift, to set
+beside what the keypoints carry (tests/probe_keypoints.py).
 
 A diagnosis tool, not a test: state-mlp runs without a camera; vision policies render at the
 policy's camera size. Yaws as 05_evaluate.py's (0, 360/R, ...).
@@ -34,15 +40,39 @@ def rollout(env, act, yaw, start=None):
     return False, np.array(eef), np.array(grip)
 
 
+class MisreadPose:
+    """The env as state-mlp reads it, with the object's yaw off by d_yaw (rad) and its xy by d_xy (m)."""
+
+    def __init__(self, env, d_yaw: float, d_xy):
+        self.env, self.d_yaw, self.d_xy = env, d_yaw, np.asarray(d_xy)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def object_pose(self):
+        pos, quat = self.env.object_pose()                       # xyz, wxyz
+        c, s = math.cos(self.d_yaw / 2), math.sin(self.d_yaw / 2)
+        w, x, y, z = quat                                        # q_z(d_yaw) * q: yaw + d_yaw
+        turned = np.array([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w])
+        return pos + np.r_[self.d_xy, 0.0], turned
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("policy", type=Path, help="a policy.pt of 04_train_bc.py")
     p.add_argument("--objects", nargs="+", required=True, help="objects to roll out")
     p.add_argument("--rollouts", type=int, default=20, help="yaws per object, evenly over 360 deg")
+    p.add_argument("--yaw-noise", type=float, default=0.0, help="state-mlp: std (deg) of a per-rollout error in the yaw it reads")
+    p.add_argument("--xy-noise", type=float, default=0.0, help="state-mlp: std (mm) of a per-rollout error in the xy it reads")
+    p.add_argument("--seed", type=int, default=0, help="seed of the misreadings")
     args = p.parse_args()
     torch.set_num_threads(1)
     model, meta = C.load_policy(args.policy, "04_train_bc.py")
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
+    if vision and (args.yaw_noise or args.xy_noise):
+        raise C.DVKError("--yaw-noise / --xy-noise misread the privileged state: pass a state-mlp policy.pt")
+    rng = np.random.default_rng(args.seed)
+    lifted = {}
     for name in args.objects:
         env = C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta))
         expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
@@ -55,14 +85,23 @@ def main():
             if plan is not None:
                 rollout(env, expert.act, yaw, lambda: expert.start(plan))
                 target = expert.target.copy()
-            policy.reset(0, env, yaw)
+            d_yaw, d_xy = rng.normal(0, math.radians(args.yaw_noise)), rng.normal(0, args.xy_noise / 1000, 2)
+            policy.reset(0, MisreadPose(env, d_yaw, d_xy) if args.yaw_noise or args.xy_noise else env, yaw)
             ok, eef, grip = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw)
+            lifted.setdefault(name, []).append(ok)
             close = int(np.argmax(grip > 0.5)) if (grip > 0.5).any() else None
             miss = ("never closed" if close is None else
                     f"closed at step {close}, {1000 * np.linalg.norm(eef[close] - target):.0f} mm from the expert's point"
                     if target is not None else f"closed at step {close}")
-            print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}", flush=True)
+            misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off)"
+                       if args.yaw_noise or args.xy_noise else "")
+            print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)
         env.close()
+    for name, oks in [*lifted.items(), ("all", sum(lifted.values(), []))]:
+        k, n = sum(oks), len(oks)
+        lo, hi = C.wilson(k, n)
+        print(f"{name:>12s}: lifts {k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]"
+              f" (yaw misread std {args.yaw_noise:g} deg, xy {args.xy_noise:g} mm)")
 
 
 if __name__ == "__main__":

@@ -50,6 +50,26 @@ def test_object_state_reads_yaw_xy_and_which_object():
     assert C.object_state(pose, "unseen", ["a", "b", "c"])[0, 4:].tolist() == [0, 0, 0]   # test object: no one-hot
 
 
+def test_misread_pose_shifts_the_yaw_and_xy_state_mlp_reads():
+    """tests/diagnose_rollouts.py --yaw-noise / --xy-noise: the pose of a real placed object, read
+    through MisreadPose, gives object_state the yaw + d_yaw and the xy + d_xy, and the sim is untouched."""
+    spec = importlib.util.spec_from_file_location("diagnose_rollouts", ROOT / "tests" / "diagnose_rollouts.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    env = C.make_env("Mug D", 64, render=False)
+    try:
+        env.set_next_placement(math.radians(100))
+        env.reset()
+        true = C.object_state(np.concatenate(env.object_pose()), "x", ["x"])[0]
+        seen = C.object_state(np.concatenate(diag.MisreadPose(env, math.radians(-130), [0.004, -0.003]).object_pose()), "x", ["x"])[0]
+        yaw = lambda st: math.degrees(math.atan2(st[0], st[1]))                             # noqa: E731
+        assert (yaw(seen) - yaw(true) + 180) % 360 - 180 == pytest.approx(-130, abs=1e-3)
+        assert (seen[2:4] - true[2:4]).tolist() == pytest.approx([0.004, -0.003], abs=1e-6)
+        assert C.object_state(np.concatenate(env.object_pose()), "x", ["x"])[0].tolist() == true.tolist()
+    finally:
+        env.close()
+
+
 def test_chunk_targets_stay_inside_their_episode():
     Y = torch.arange(5, dtype=torch.float32)[:, None].repeat(1, 4)               # frames 0..4, episodes [0,3), [3,5)
     Yc = C.chunk_targets(Y, np.array([0, 3, 5]), 3)
@@ -183,6 +203,37 @@ def test_live_keypoints_equal_the_offline_keypoints_04_trained_on(chain):
     for B in (1, 4):
         live = np.concatenate([policy.act(obs[j:j + B], list(range(B)))[1] for j in range(0, len(obs), B)])
         assert np.array_equal(live.reshape(len(idx), -1), offline[idx].numpy()), B
+
+
+def test_first_frame_state_is_the_same_live_and_offline(chain):
+    """04 --first-frame trains on with_first_frame(K(I)): each frame's keypoints beside its episode's
+    first frame's. 05's LivePolicy keeps each rollout's first visual state: fed the second demo's
+    frames in order, a policy with that input acts as it does on 04's offline rows, frame by frame."""
+    demos, feats = chain["demos"], chain["features"]
+    _, meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
+    folder = C.folder_name("Mug D")
+    demo = np.load(demos / f"{folder}.npz")
+    starts = demo["episode_starts"]
+    K = C.vit_state_offline("dvk", dict(np.load(feats / f"{folder}.npz")), meta["references"].numpy())   # T x 2m
+    X = C.with_first_frame(K, starts)                                                                    # T x 4m
+    assert torch.equal(X[starts[1]:starts[2], K.shape[1]:], K[starts[1]].expand(starts[2] - starts[1], -1))
+    assert not torch.equal(X[starts[1] + 20, :K.shape[1]], X[starts[1] + 20, K.shape[1]:])   # the arm moved the keypoints
+    spec = dict(encoder="dvk", head="mlp", hidden=[32], grip="mse", chunk=1, history=1, first_frame=True,
+                state_dim=int(X.shape[1]))
+    torch.manual_seed(0)
+    model = C.BCPolicy(spec).eval()
+    policy = C.make_live_policy(model, meta)
+    policy.reset(0, None, 0.0)
+    idx = np.arange(starts[1], starts[2], 6)
+    live = []
+    for i in idx:
+        obs = {f"{C.CAMERA_NAME}_image": demo["images"][i][::-1], "robot0_eef_pos": demo["proprio"][i, :3],
+               "robot0_eef_quat": demo["proprio"][i, 3:7], "robot0_gripper_qpos": demo["proprio"][i, 7:]}
+        live.append(policy.act([obs], [0])[0][0])
+    with torch.inference_mode():
+        offline = model.act(X[idx], torch.as_tensor(demo["proprio"][idx], dtype=torch.float32))[0].clamp(-1, 1)
+        offline[:, 3] = offline[:, 3].round()
+    assert np.abs(np.stack(live) - offline.numpy()).max() < 1e-6
 
 
 def test_segmentation_names_what_lies_under_known_points():

@@ -201,3 +201,26 @@ def test_03_more_clusters_than_vectors(chain, tmp_path):
     line = user_error("03_cluster_references.py", "--preset", "tiny", "--demos", demos,
                       "--features", feats, "--out", tmp_path / "r.npz", "--every", 1000, "--M", 200)
     assert "--M 200 clusters but the bag holds only 128 vectors (2 frames x 8 x 8 patches)" in line
+
+
+def test_first_frames_bag_holds_each_episodes_first_frames(chain, tmp_path):
+    """03 --first-frames N clusters the first N frames of every episode (the scene before the arm
+    comes near the object) instead of every k-th frame: the bag's frame count, the field in
+    references.npz, and which frames they are (planted: each frame's keys carry its index)."""
+    import importlib.util
+    from conftest import ROOT
+    spec = importlib.util.spec_from_file_location("stage03", ROOT / "03_cluster_references.py")
+    stage03 = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stage03)
+    keys = np.broadcast_to(np.arange(12, dtype=np.float16)[:, None, None, None], (12, 2, 2, 4))   # T x N x N x D
+    planted = dict(keys=keys, saliency=np.zeros((12, 2, 2), np.float16), episode_starts=np.array([0, 5, 7, 12]))
+    x, sal = stage03.bag_of_features([planted], 2, first_frames=3)
+    assert x.view(-1, 4, 4)[:, 0, 0].tolist() == [0, 1, 2, 5, 6, 7, 8, 9] and sal.shape == (8, 4)   # episode 2 has 2 frames
+    x, _ = stage03.bag_of_features([planted], 5)
+    assert x.view(-1, 4, 4)[:, 0, 0].tolist() == [0, 5, 10]
+    out = tmp_path / "references_first3.npz"
+    run_script("03_cluster_references.py", "--preset", "tiny", "--features", chain["features"], "--demos", chain["demos"],
+               "--first-frames", 3, "--M", 8, "--m", 4, "--out", out)
+    refs = np.load(out)
+    episodes = sum(len(np.load(chain["features"] / f"{C.folder_name(n)}.npz")["episode_starts"]) - 1 for n in TINY)
+    assert int(refs["first_frames"]) == 3 and int(refs["frames"]) == 3 * episodes and refs["reference_features"].shape == (4, 384)
