@@ -257,7 +257,7 @@ def main():
     args.out = args.out or C.default_references(args.benchmark, args.fold, args.features)
     folders = [C.known_folder(n) for n in names]
     every = args.every or C.PRESETS[args.preset]["cluster_every"]
-    if every < 1 or (args.first_frames or 1) < 1 or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
+    if every < 1 or (args.first_frames is not None and args.first_frames < 1) or not 1 <= args.m <= args.M or not 0 <= (args.heatmap_ref or 0) < args.m:
         raise C.DVKError(f"need --every >= 1, --first-frames >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
                          f"first-frames={args.first_frames}, M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
     if args.census:

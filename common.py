@@ -2945,6 +2945,11 @@ def history_columns(spec: dict) -> tuple:
     return HISTORY_OF[spec.get("history_of", "gripper")]
 
 
+def episode_first_frames(starts) -> torch.Tensor:
+    """E + 1 episode offsets -> T: the index of each frame's episode's first frame."""
+    return torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))
+
+
 def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.Tensor:
     """T x 9 proprio -> T x (9 + (K-1) c): each frame's proprio s_t and the change of its columns
     `cols` over the last K - 1 steps inside its episode, s_t - s_(t-j) for j = 1..K-1 (a frame
@@ -2954,7 +2959,7 @@ def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.T
     last action, and a policy then copies it: measured, see the README.)"""
     if K == 1:
         return proprio
-    first = torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))                # T: first frame of its episode
+    first = episode_first_frames(starts)                                            # T
     t, c = torch.arange(len(proprio)), list(cols)
     return torch.cat([proprio] + [proprio[:, c] - proprio[torch.maximum(t - j, first)][:, c] for j in range(1, K)], 1)
 
@@ -2964,8 +2969,7 @@ def with_first_frame(states, starts) -> torch.Tensor:
     The object stays put until it is grasped, and at the first frame the arm is far from it: there
     the keypoints read its pose best, the approaching hand hides it later (tests/probe_keypoints.py
     --offset measures both)."""
-    first = torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))               # T: first frame of its episode
-    return torch.cat([states, states[first]], 1)
+    return torch.cat([states, states[episode_first_frames(starts)]], 1)
 
 
 def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:

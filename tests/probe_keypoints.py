@@ -31,14 +31,19 @@ def probed_frames(starts, frames=FRAMES, offset=0):
     return np.concatenate([np.minimum(np.arange(s + offset, s + offset + frames), e - 1) for s, e in zip(starts[:-1], starts[1:])])
 
 
+def held_out(starts, frames=FRAMES):
+    """Per probed frame: whether its episode is one of the 1 in 5 the probe is tested on."""
+    return np.repeat(np.arange(len(starts) - 1), frames) % 5 == 0
+
+
 def probe(keys, pose, starts, refs, folder, frames=FRAMES, steps=3000, subpatch=False, offset=0):
     """keys: T x N x N x D of every frame, or of probed_frames(starts) only (then len(keys) is E * frames)."""
     idx = probed_frames(starts, frames, offset)
-    episode = np.repeat(np.arange(len(starts) - 1), frames)
     probed = keys if len(keys) == len(idx) else keys[idx]                           # E*frames x N x N x D
     kp = C.keypoints_from_keys(probed, refs, subpatch=subpatch).flatten(1).numpy()   # E*frames x 2m
     y = C.object_state(pose[idx], folder, [folder])[:, :4].numpy()                 # sin, cos, x, y
-    train, test = episode % 5 != 0, episode % 5 == 0
+    test = held_out(starts, frames)
+    train = ~test
     xm, xs, ym, ys = kp[train].mean(0), kp[train].std(0) + 1e-6, y[train].mean(0), y[train].std(0)
     X, Y = torch.tensor((kp - xm) / xs, dtype=torch.float32), torch.tensor((y - ym) / ys, dtype=torch.float32)
     net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 4))
@@ -115,7 +120,7 @@ def recluster(probed, M=C.M_CANDIDATES, m=C.M_KEEP, tau=C.TAU):
         rows = probed_frames(demo["episode_starts"])
         if len(k) != len(rows):                                          # stage 02's keys of every frame
             k, s = k[rows], s[rows]
-        train = np.repeat(np.arange(len(demo["episode_starts"]) - 1), FRAMES) % 5 != 0
+        train = ~held_out(demo["episode_starts"])
         keys.append(k[train].reshape(-1, k.shape[-1])), sal.append(s[train].reshape(int(train.sum()), -1))
     x, saliency = np.concatenate(keys), torch.from_numpy(np.concatenate(sal).astype(np.float32))   # (J*P) x 384, J x P
     res = C.kmeans(torch.from_numpy(x), M, seed=0)
