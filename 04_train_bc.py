@@ -19,7 +19,8 @@ with Adam. One training loop serves every method = --encoder x --head (common.BC
     heads     mlp (eq. 3) or rnn (robomimic BC-RNN: LSTM 2 layers -> 5-mode GMM, NLL on windows of 10)
     recipe    --grip ce (the grip as a 3-way open/hold/close decision), --chunk K (K actions per
               call, temporally ensembled in the loop) and --history K (the gripper joints' change
-              over the last K - 1 steps: whether the fingers still close); the defaults
+              over the last K - 1 steps: whether the fingers still close), --keypoint-swap P (DVK:
+              a keypoint swapped for another frame's with probability P while training); the defaults
               (--grip mse --chunk 1 --history 1) are the paper's MLP
 As in the paper (after robomimic) the policy is rolled out in the training environments every
 `eval_every` epochs and the checkpoint with the best success is kept (ties: the later one); the
@@ -108,6 +109,9 @@ def parse_args():
                    "two joints (whether they still close) or of the whole proprio (shows the arm's last action too)")
     p.add_argument("--first-frame", action="store_true", help="also the visual state of the episode's first frame "
                    "(the object seen before the arm comes near; it does not move until grasped); not for image encoders")
+    p.add_argument("--keypoint-swap", type=float, default=0.0, help="DVK, training only: each keypoint of a "
+                   "training row is, with this probability, swapped for the same reference's keypoint in another "
+                   "row of the batch (common.swap_keypoints; default 0: the paper's plain BC)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
@@ -283,6 +287,7 @@ def train(args, budget):
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **({"first_frame": True} if args.first_frame else {}),
+                **({"keypoint_swap": args.keypoint_swap} if args.keypoint_swap else {}),   # a record: 05 ignores it
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
@@ -298,6 +303,9 @@ def train(args, budget):
         if image:
             raise C.DVKError("--first-frame adds the first frame's visual state: not for image encoders (scratch, r3m, ...)")
         X = C.with_first_frame(X, starts)                                          # T x 2D
+    if args.keypoint_swap and (args.encoder not in C.KEYPOINT_STATES or args.head != "mlp" or not 0 < args.keypoint_swap < 1):
+        raise C.DVKError(f"--keypoint-swap is a probability in (0, 1) for the keypoint MLPs (dvk, dvk_sub; "
+                         f"got {args.keypoint_swap} with {args.encoder}-{args.head})")
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)
@@ -334,7 +342,8 @@ def train(args, budget):
         losses = []
         for _ in range(cfg["steps"]):
             idx = minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
-            loss = model.loss(X[idx], S[idx], Y[idx])
+            x = C.swap_keypoints(X[idx], args.keypoint_swap, gen) if args.keypoint_swap else X[idx]   # B x 2m
+            loss = model.loss(x, S[idx], Y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -2972,6 +2972,19 @@ def with_first_frame(states, starts) -> torch.Tensor:
     return torch.cat([states, states[episode_first_frames(starts)]], 1)
 
 
+def swap_keypoints(x, p: float, gen) -> torch.Tensor:
+    """B x 2m keypoint states -> B x 2m (04 --keypoint-swap, training only): each keypoint (its x
+    and y together) of each row is, with probability p, replaced by the same reference's keypoint
+    in another random row of the batch. A keypoint whose argmax jumps (the hand covers its part, a
+    near-tie flips) then carries no label the policy could hang on: it must read the task from the
+    keypoints that agree, not from any one. The marginal of each keypoint is unchanged."""
+    B, m = x.shape[0], x.shape[1] // 2
+    pairs = x.reshape(B, m, 2)                                                      # B x m x 2
+    donor = torch.randint(B, (B, m), generator=gen)                                 # B x m: whose keypoint
+    swap = torch.rand(B, m, generator=gen) < p                                      # B x m
+    return torch.where(swap[..., None], pairs[donor, torch.arange(m)], pairs).reshape(B, 2 * m)
+
+
 def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:
     """checks.json (per check: epoch, lifts k/n per object, Wilson interval) and checks.png
     (success vs epoch per training object, 95% intervals, the kept epoch marked)."""

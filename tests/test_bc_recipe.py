@@ -5,6 +5,7 @@ DART noise in the env, and one trained policy that lifts in the closed loop.
     python -m pytest -q tests/test_bc_recipe.py
 """
 import importlib.util
+import json
 import math
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 import common as C
-from conftest import ROOT, run_script as run
+from conftest import ROOT, run_script as run, user_error
 
 
 def stage(n):
@@ -279,3 +280,34 @@ def test_rollout_checks_are_saved_and_drawn(chain):
         assert n == 1 and k in (0, 1) and checks["checks"][0]["interval"][obj] == pytest.approx(list(C.wilson(k, n)))
     assert (run_dir / "checks.png").stat().st_size > 5000
     assert stage(4).check_yaws(10, 0) == [18.0 + 36 * i for i in range(10)]      # 05 rolls out at 0, 36, ...
+
+
+def test_keypoint_swap_moves_whole_keypoints_between_rows():
+    """common.swap_keypoints (04 --keypoint-swap): each planted keypoint names its row and its
+    reference (x = 100 row + k, y = -x). After the swap every keypoint is still its own reference's,
+    its x and y come from one row together, a share p of them (less the draws of the row itself)
+    from another row, and the same generator seed swaps the same ones."""
+    B, m, p = 64, 50, 0.3
+    ids = 100 * torch.arange(B)[:, None] + torch.arange(m)                    # B x m
+    x = torch.stack([ids, -ids], -1).reshape(B, 2 * m).float()                  # B x 2m
+    out = C.swap_keypoints(x, p, torch.Generator().manual_seed(0)).reshape(B, m, 2)
+    assert torch.equal(out[..., 1], -out[..., 0])                               # x and y of one row
+    assert torch.equal(out[..., 0].long() % 100, torch.arange(m).expand(B, m))  # the same reference
+    moved = (out[..., 0].long() // 100 != torch.arange(B)[:, None]).float().mean().item()
+    assert abs(moved - p * (1 - 1 / B)) < 0.03, moved
+    again = C.swap_keypoints(x, p, torch.Generator().manual_seed(0)).reshape(B, m, 2)
+    assert torch.equal(out, again)
+
+
+def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
+    """04 --keypoint-swap trains the tiny DVK-MLP and records its probability in the policy's spec
+    (05 runs the policy as any other); on state-mlp, which has no keypoints, it is a one-line error."""
+    common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
+              "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--eval-rollouts", 0]
+    run("04_train_bc.py", *common, "--keypoint-swap", 0.2, "--name", "swap")
+    _, meta = C.load_policy(tmp_path / "swap" / "policy.pt", "04")
+    assert meta["spec"]["keypoint_swap"] == 0.2 and meta["epoch"] == 20
+    losses = [json.loads(l)["loss"] for l in (tmp_path / "swap" / "train_log.jsonl").read_text().splitlines()]
+    assert np.isfinite(losses).all() and losses[-1] < losses[0]
+    line = user_error("04_train_bc.py", *common, "--encoder", "state", "--keypoint-swap", 0.2)
+    assert "--keypoint-swap" in line and "state" in line
