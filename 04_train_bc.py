@@ -282,6 +282,9 @@ def train(args, budget):
     name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"
     C.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
+    if args.keypoint_swap and (args.encoder not in C.KEYPOINT_STATES or args.head != "mlp" or not 0 < args.keypoint_swap < 1):
+        raise C.DVKError(f"--keypoint-swap is a probability in (0, 1) for the keypoint MLPs (dvk, dvk_sub; "
+                         f"got {args.keypoint_swap} with {args.encoder}-{args.head})")
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
@@ -303,9 +306,6 @@ def train(args, budget):
         if image:
             raise C.DVKError("--first-frame adds the first frame's visual state: not for image encoders (scratch, r3m, ...)")
         X = C.with_first_frame(X, starts)                                          # T x 2D
-    if args.keypoint_swap and (args.encoder not in C.KEYPOINT_STATES or args.head != "mlp" or not 0 < args.keypoint_swap < 1):
-        raise C.DVKError(f"--keypoint-swap is a probability in (0, 1) for the keypoint MLPs (dvk, dvk_sub; "
-                         f"got {args.keypoint_swap} with {args.encoder}-{args.head})")
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)

@@ -301,7 +301,8 @@ def test_keypoint_swap_moves_whole_keypoints_between_rows():
 
 def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
     """04 --keypoint-swap trains the tiny DVK-MLP and records its probability in the policy's spec
-    (05 runs the policy as any other); on state-mlp, which has no keypoints, it is a one-line error."""
+    (05 runs the policy as any other); on state-mlp, which has no keypoints, it is a one-line error
+    that leaves no run folder behind."""
     common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
               "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--eval-rollouts", 0]
     run("04_train_bc.py", *common, "--keypoint-swap", 0.2, "--name", "swap")
@@ -311,3 +312,4 @@ def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
     assert np.isfinite(losses).all() and losses[-1] < losses[0]
     line = user_error("04_train_bc.py", *common, "--encoder", "state", "--keypoint-swap", 0.2)
     assert "--keypoint-swap" in line and "state" in line
+    assert not (tmp_path / "inter_state-mlp_s0").exists()                     # refused before any run folder
