@@ -127,6 +127,36 @@ def test_census_tallies_every_keypoint_of_the_expert_episodes(chain, tmp_path):
     assert np.asarray(Image.open(tmp_path / "keypoint_census.png").convert("RGB")).std() > 20
 
 
+def test_object_oracle_keeps_the_candidates_that_land_on_the_object(chain, tmp_path):
+    """03 --census --oracle-references (issue 11's diagnosis): all M candidates are tallied and the m
+    whose keypoints land on the object most often are kept, most first; planted counts, then the
+    tiny chain's file (its rows are --out's centroids, the shares by cluster id)."""
+    import importlib.util
+    from conftest import ROOT
+    spec = importlib.util.spec_from_file_location("stage03", ROOT / "03_cluster_references.py")
+    stage03 = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stage03)
+    counts = np.array([[1, 0, 9, 0, 0], [8, 2, 0, 0, 0], [0, 0, 0, 0, 0], [5, 0, 0, 5, 0], [10, 0, 0, 0, 0]])
+    rank, share = stage03.object_oracle(counts, 3)
+    assert rank.tolist() == [4, 1, 3] and np.allclose(share, [0.1, 0.8, 0.0, 0.5, 1.0])   # the empty row: 0, not NaN
+    feats, out = chain["features"], tmp_path / "references_oracle.npz"
+    run_script("03_cluster_references.py", "--preset", "tiny", "--census", "--features", feats, "--demos", chain["demos"],
+               "--out", feats / "references.npz", "--census-rollouts", 1, "--m", 5, "--oracle-references", out,
+               "--results", tmp_path)
+    base, oracle = np.load(feats / "references.npz"), np.load(out)
+    M = len(base["centroids"])
+    assert str(oracle["selection"]) == "object-oracle" and int(oracle["m"]) == 5 and oracle["object_share"].shape == (M,)
+    assert np.array_equal(oracle["reference_features"], base["centroids"][oracle["kept"]])
+    shares = oracle["object_share"][oracle["kept"]]
+    assert (np.diff(shares) <= 0).all() and shares[-1] >= np.sort(oracle["object_share"])[-5] and shares[0] > 0
+    counts = np.array(C.load_json(tmp_path / "keypoint_census.json", "03")["sets"]["expert, training objects"]["counts"])
+    assert counts.shape == (M, len(C.SEG_CLASSES))                       # every candidate tallied, in vote order
+    assert np.allclose(np.sort(counts[:, 0] / counts.sum(1)), np.sort(oracle["object_share"]))
+    line = user_error("03_cluster_references.py", "--preset", "tiny", "--census", "--features", feats, "--demos",
+                      chain["demos"], "--out", feats / "references.npz", "--oracle-references", out,
+                      "--census-policy", tmp_path / "policy.pt")
+    assert "--oracle-references tallies the expert only" in line
+
 # --- bad input: one line, exit 2 -------------------------------------------------------------
 
 def test_02_demos_missing(tmp_path):
