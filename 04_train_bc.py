@@ -20,7 +20,8 @@ with Adam. One training loop serves every method = --encoder x --head (common.BC
     recipe    --grip ce (the grip as a 3-way open/hold/close decision), --chunk K (K actions per
               call, temporally ensembled in the loop) and --history K (the gripper joints' change
               over the last K - 1 steps: whether the fingers still close), --keypoint-swap P (DVK:
-              a keypoint swapped for another frame's with probability P while training); the defaults
+              a keypoint swapped for another frame's with probability P while training), --first-frame
+              [only] (the episode's first frame's visual state beside the current one's, or in its place); the defaults
               (--grip mse --chunk 1 --history 1) are the paper's MLP
 As in the paper (after robomimic) the policy is rolled out in the training environments every
 `eval_every` epochs and the checkpoint with the best success is kept (ties: the later one); the
@@ -107,8 +108,10 @@ def parse_args():
                    "steps (s_t - s_(t-j), j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
     p.add_argument("--history-of", choices=list(C.HISTORY_OF), default="gripper", help="--history of the gripper's "
                    "two joints (whether they still close) or of the whole proprio (shows the arm's last action too)")
-    p.add_argument("--first-frame", action="store_true", help="also the visual state of the episode's first frame "
-                   "(the object seen before the arm comes near; it does not move until grasped); not for image encoders")
+    p.add_argument("--first-frame", nargs="?", const="beside", choices=C.FIRST_FRAME, help="the visual state of the "
+                   "episode's first frame (the object seen before the arm comes near; it does not move until grasped): "
+                   "beside the current frame's (the flag alone) or 'only' in its place (the ViT then runs once per "
+                   "rollout); for the frozen-ViT states (dvk, dvk_sub, cls, cls_gem)")
     p.add_argument("--keypoint-swap", type=float, default=0.0, help="DVK, training only: each keypoint of a "
                    "training row is, with this probability, swapped for the same reference's keypoint in another "
                    "row of the batch (common.swap_keypoints; default 0: the paper's plain BC)")
@@ -282,6 +285,9 @@ def train(args, budget):
     name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"
     C.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
+    if args.first_frame and args.encoder not in C.VIT_STATES:
+        raise C.DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
+                         f"not {args.encoder}'s; drop it")
     if args.keypoint_swap and (args.encoder not in C.KEYPOINT_STATES or args.head != "mlp" or not 0 < args.keypoint_swap < 1):
         raise C.DVKError(f"--keypoint-swap is a probability in (0, 1) for the keypoint MLPs (dvk, dvk_sub; "
                          f"got {args.keypoint_swap} with {args.encoder}-{args.head})")
@@ -289,7 +295,7 @@ def train(args, budget):
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
-                **({"first_frame": True} if args.first_frame else {}),
+                **({"first_frame": args.first_frame} if args.first_frame else {}),
                 **({"keypoint_swap": args.keypoint_swap} if args.keypoint_swap else {}),   # a record: 05 ignores it
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
@@ -302,10 +308,8 @@ def train(args, budget):
     if args.history > 1 and args.head != "mlp":
         raise C.DVKError("--history is for the MLP head (the RNN keeps its own memory)")
     S = C.with_history(S, starts, args.history, C.HISTORY_OF[args.history_of])     # T x (9 + (K-1) c)
-    if args.first_frame:
-        if image:
-            raise C.DVKError("--first-frame adds the first frame's visual state: not for image encoders (scratch, r3m, ...)")
-        X = C.with_first_frame(X, starts)                                          # T x 2D
+    if args.first_frame:                                                           # T x 2D, or T x D ('only')
+        X = C.with_first_frame(X, starts, args.first_frame)
     spec["state_dim"] = 0 if image else int(X.shape[1])
     model = C.BCPolicy(spec, load_weights=True)
     model.set_normalisation(None if image else X, S)

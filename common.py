@@ -2964,12 +2964,24 @@ def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.T
     return torch.cat([proprio] + [proprio[:, c] - proprio[torch.maximum(t - j, first)][:, c] for j in range(1, K)], 1)
 
 
-def with_first_frame(states, starts) -> torch.Tensor:
-    """T x D states -> T x 2D: each frame's state beside its episode's first frame's (04 --first-frame).
+FIRST_FRAME = ("beside", "only")          # 04 --first-frame: K(I_0) beside K(I_t), or K(I_0) in its place
+
+
+def first_frame_mode(spec: dict) -> str | None:
+    """A policy spec's --first-frame mode (policies saved before 'only' existed record True: beside)."""
+    mode = spec.get("first_frame", False)
+    return "beside" if mode is True else (mode or None)
+
+
+def with_first_frame(states, starts, mode: str = "beside") -> torch.Tensor:
+    """T x D states -> T x 2D: each frame's state beside its episode's first frame's (04 --first-frame),
+    or (mode 'only') T x D: the first frame's state in place of each frame's own.
     The object stays put until it is grasped, and at the first frame the arm is far from it: there
     the keypoints read its pose best, the approaching hand hides it later (tests/probe_keypoints.py
-    --offset measures both)."""
-    return torch.cat([states, states[episode_first_frames(starts)]], 1)
+    --offset measures both). With 'only' the visual input no longer moves under the policy during
+    the approach (the keypoints that jump to the arm as it comes in), as State-MLP's pose does not."""
+    first = states[episode_first_frames(starts)]                                   # T x D
+    return first if mode == "only" else torch.cat([states, first], 1)
 
 
 def swap_keypoints(x, p: float, gen) -> torch.Tensor:
@@ -3082,7 +3094,7 @@ class LivePolicy:
         self.train_folders = list(train_objects)              # state-mlp's one-hot order
         self.chunk, self.history = model.spec.get("chunk", 1), model.spec.get("history", 1)
         self.history_cols = list(history_columns(model.spec))
-        self.first_frame = model.spec.get("first_frame", False)
+        self.first_frame = first_frame_mode(model.spec)           # None, 'beside' or 'only'
         self.state, self.count, self.envs, self.chunks, self.past, self.first = {}, {}, {}, {}, {}, {}
 
     def reset(self, slot, env, yaw):
@@ -3113,13 +3125,21 @@ class LivePolicy:
             obs = torch.cat([object_state(np.concatenate(self.envs[i].object_pose()), self.folders[i],
                                           self.train_folders) for i in slots])
             kp = None
+        elif self.first_frame == "only":  # the ViT sees each rollout's first frame, and only that one
+            fresh = [j for j, i in enumerate(slots) if self.first[i] is None]
+            if fresh:                                                             # F x D, F x m x 2
+                o, k = self.vit(np.stack([image_from_obs(obs_list[j]) for j in fresh]))
+                for r, j in enumerate(fresh):
+                    self.first[slots[j]] = (o[r].clone(), k[r].clone())
+            obs = torch.stack([self.first[i][0] for i in slots])                  # B x D
+            kp = torch.stack([self.first[i][1] for i in slots])                   # B x m x 2
         elif self.vit is not None:
             images = np.stack([image_from_obs(o) for o in obs_list])             # B x H x W x 3
             obs, kp = self.vit(images)                                            # B x D, B x m x 2
         else:
             images = np.stack([image_from_obs(o) for o in obs_list])
             obs, kp = resize_images(images, self.resize), None                    # B x 84 x 84 x 3
-        if self.first_frame:              # B x 2D: beside this rollout's first state (with_first_frame)
+        if self.first_frame == "beside":  # B x 2D: beside this rollout's first state (with_first_frame)
             for j, i in enumerate(slots):
                 if self.first[i] is None:
                     self.first[i] = obs[j].clone()

@@ -206,35 +206,48 @@ def test_live_keypoints_equal_the_offline_keypoints_04_trained_on(chain):
         assert np.array_equal(live.reshape(len(idx), -1), offline[idx].numpy()), B
 
 
-def test_first_frame_state_is_the_same_live_and_offline(chain):
+@pytest.mark.parametrize("mode", C.FIRST_FRAME)
+def test_first_frame_state_is_the_same_live_and_offline(chain, mode):
     """04 --first-frame trains on with_first_frame(K(I)): each frame's keypoints beside its episode's
-    first frame's. 05's LivePolicy keeps each rollout's first visual state: fed the second demo's
-    frames in order, a policy with that input acts as it does on 04's offline rows, frame by frame."""
+    first frame's ('beside'), or the first frame's in their place ('only'). 05's LivePolicy keeps
+    each rollout's first visual state: fed the second demo's frames in order, a policy with that
+    input acts as it does on 04's offline rows, frame by frame; with 'only' the ViT sees the first
+    frame alone."""
     demos, feats = chain["demos"], chain["features"]
     _, meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
     folder = C.folder_name("Mug D")
     demo = np.load(demos / f"{folder}.npz")
     starts = demo["episode_starts"]
     K = C.vit_state_offline("dvk", dict(np.load(feats / f"{folder}.npz")), meta["references"].numpy())   # T x 2m
-    X = C.with_first_frame(K, starts)                                                                    # T x 4m
-    assert torch.equal(X[starts[1]:starts[2], K.shape[1]:], K[starts[1]].expand(starts[2] - starts[1], -1))
-    assert not torch.equal(X[starts[1] + 20, :K.shape[1]], X[starts[1] + 20, K.shape[1]:])   # the arm moved the keypoints
-    spec = dict(encoder="dvk", head="mlp", hidden=[32], grip="mse", chunk=1, history=1, first_frame=True,
+    X = C.with_first_frame(K, starts, mode)                                                              # T x 4m or T x 2m
+    first = X[starts[1]:starts[2], K.shape[1]:] if mode == "beside" else X[starts[1]:starts[2]]
+    assert torch.equal(first, K[starts[1]].expand(starts[2] - starts[1], -1))
+    assert not torch.equal(K[starts[1] + 20], K[starts[1]])                         # the arm moved the keypoints
+    if mode == "beside":
+        assert torch.equal(X[:, :K.shape[1]], K)
+    spec = dict(encoder="dvk", head="mlp", hidden=[32], grip="mse", chunk=1, history=1, first_frame=mode,
                 state_dim=int(X.shape[1]))
     torch.manual_seed(0)
     model = C.BCPolicy(spec).eval()
     policy = C.make_live_policy(model, meta)
+    frames_seen, vit = [], policy.vit
+    policy.vit = lambda images: (frames_seen.append(len(images)), vit(images))[1]   # the real ViT, its calls counted
     policy.reset(0, None, 0.0)
     idx = np.arange(starts[1], starts[2], 6)
-    live = []
+    live, keypoints = [], []
     for i in idx:
         obs = {f"{C.CAMERA_NAME}_image": demo["images"][i][::-1], "robot0_eef_pos": demo["proprio"][i, :3],
                "robot0_eef_quat": demo["proprio"][i, 3:7], "robot0_gripper_qpos": demo["proprio"][i, 7:]}
-        live.append(policy.act([obs], [0])[0][0])
+        a, kp = policy.act([obs], [0])
+        live.append(a[0])
+        keypoints.append(kp[0])
     with torch.inference_mode():
         offline = model.act(X[idx], torch.as_tensor(demo["proprio"][idx], dtype=torch.float32))[0].clamp(-1, 1)
         offline[:, 3] = offline[:, 3].round()
     assert np.abs(np.stack(live) - offline.numpy()).max() < 1e-6
+    assert sum(frames_seen) == (1 if mode == "only" else len(idx))
+    if mode == "only":                                   # the recorded keypoints: the first frame's, every step
+        assert np.array_equal(np.stack(keypoints).reshape(len(idx), -1), K[[starts[1]] * len(idx)].numpy())
 
 
 def test_segmentation_names_what_lies_under_known_points():
@@ -313,3 +326,19 @@ def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
     line = user_error("04_train_bc.py", *common, "--encoder", "state", "--keypoint-swap", 0.2)
     assert "--keypoint-swap" in line and "state" in line
     assert not (tmp_path / "inter_state-mlp_s0").exists()                     # refused before any run folder
+
+
+def test_first_frame_only_trains_and_rolls_out(chain, tmp_path):
+    """04 --first-frame only trains the tiny DVK-MLP on K(I_0) alone (its input is 2m wide, as the
+    plain policy's), records the mode in its spec and runs its rollout check in the real env; on
+    state-mlp, which has no frozen-ViT state, it is a one-line error that leaves no run folder."""
+    common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
+              "--references", chain["features"] / "references.npz", "--runs", tmp_path]
+    run("04_train_bc.py", *common, "--first-frame", "only", "--name", "first")
+    model, meta = C.load_policy(tmp_path / "first" / "policy.pt", "04")
+    m = len(meta["references"])
+    assert meta["spec"]["first_frame"] == "only" and meta["spec"]["state_dim"] == 2 * m
+    assert meta["selection"]["lifts"] and meta["epoch"] == 20                  # the check ran closed loop
+    line = user_error("04_train_bc.py", *common, "--encoder", "state", "--first-frame", "only")
+    assert "--first-frame" in line and "state" in line
+    assert not (tmp_path / "inter_state-mlp_s0").exists()
