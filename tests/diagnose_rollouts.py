@@ -3,11 +3,16 @@ the policy's rollout (lifted or not, when it closed, how far from the expert's g
 
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" --yaw-noise 19
+    python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s0/policy.pt --objects "Mug D" --rollouts 10 --demos demos
 
 --yaw-noise / --xy-noise (state-mlp only) give the policy the object's pose misread by a fixed error per
 rollout, drawn from a normal of that std (deg, mm; per rollout, as a keypoint reading is wrong at a
 given view rather than from step to step): how well the pose must be read for BC to lift, to set
 beside what the keypoints carry (tests/probe_keypoints.py).
+
+--demos FOLDER rolls out at the yaws and xy placements of each object's first --rollouts demos
+instead: states the policy was trained on. A miss there is the fit's or the closed loop's; a miss
+only at 05's yaws, between the demos', is the policy's failure to interpolate.
 
 A diagnosis tool, not a test: state-mlp runs without a camera; vision policies render at the
 policy's camera size. Yaws as 05_evaluate.py's (0, 360/R, ...).
@@ -24,9 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import common as C  # noqa: E402
 
 
-def rollout(env, act, yaw, start=None):
+def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
     """One episode: per step the eef position and the grip command; success and steps."""
-    env.set_next_placement(math.radians(yaw))
+    env.set_next_placement(math.radians(yaw), xy)
     obs = env.reset()
     if start:
         start()
@@ -65,6 +70,8 @@ def main():
     p.add_argument("--yaw-noise", type=float, default=0.0, help="state-mlp: std (deg) of a per-rollout error in the yaw it reads")
     p.add_argument("--xy-noise", type=float, default=0.0, help="state-mlp: std (mm) of a per-rollout error in the xy it reads")
     p.add_argument("--seed", type=int, default=0, help="seed of the misreadings")
+    p.add_argument("--demos", type=Path, help="roll out at the yaws and xy of each object's first --rollouts demos "
+                   "in this stage-01 folder (training states) instead of 05's even yaws")
     args = p.parse_args()
     torch.set_num_threads(1)
     model, meta = C.load_policy(args.policy, "04_train_bc.py")
@@ -77,17 +84,22 @@ def main():
         env = C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta))
         expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
         policy = C.make_live_policy(model, meta)
-        for yaw in C.even_yaws(args.rollouts):
-            plan, _ = expert.plan(math.radians(yaw))
+        if args.demos:                                           # the demos' own placements (radians, m)
+            demo = C.load_demos(args.demos, name)
+            placements = [(math.degrees(y) % 360, xy) for y, xy in zip(demo["yaw"][:args.rollouts], demo["xy"])]
+        else:
+            placements = [(yaw, (0.0, 0.0)) for yaw in C.even_yaws(args.rollouts)]
+        for yaw, xy in placements:
+            plan, _ = expert.plan(math.radians(yaw), xy)
             how = "no pinch lifts" if plan is None else (f"{plan.grasp.kind if plan.grasp else '?'} #{plan.candidate_index + 1}"
                                                          + (f", turned {math.degrees(plan.turn):+.0f} deg first" if plan.turn else ""))
             target = None
             if plan is not None:
-                rollout(env, expert.act, yaw, lambda: expert.start(plan))
+                rollout(env, expert.act, yaw, lambda: expert.start(plan), xy)
                 target = expert.target.copy()
             d_yaw, d_xy = rng.normal(0, math.radians(args.yaw_noise)), rng.normal(0, args.xy_noise / 1000, 2)
             policy.reset(0, MisreadPose(env, d_yaw, d_xy) if args.yaw_noise or args.xy_noise else env, yaw)
-            ok, eef, grip = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw)
+            ok, eef, grip = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
             lifted.setdefault(name, []).append(ok)
             close = int(np.argmax(grip > 0.5)) if (grip > 0.5).any() else None
             miss = ("never closed" if close is None else
