@@ -115,6 +115,11 @@ def parse_args():
     p.add_argument("--keypoint-swap", type=float, default=0.0, help="DVK, training only: each keypoint of a "
                    "training row is, with this probability, swapped for the same reference's keypoint in another "
                    "row of the batch (common.swap_keypoints; default 0: the paper's plain BC)")
+    p.add_argument("--keypoint-noise", type=float, default=0.0, help="DVK, training only: the std of a Gaussian "
+                   "added to every keypoint coordinate of a training row (image units: a patch is 2/grid wide; "
+                   "common.augment_keypoints; default 0)")
+    p.add_argument("--visual-bottleneck", type=int, default=0, help="MLP on a frozen-ViT state: pass the visual "
+                   "state through a 256-wide MLP to this many numbers before the head (default 0: the paper's, none)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
@@ -288,15 +293,14 @@ def train(args, budget):
     if args.first_frame and args.encoder not in C.VIT_STATES:
         raise C.DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
                          f"not {args.encoder}'s; drop it")
-    if args.keypoint_swap and (args.encoder not in C.KEYPOINT_STATES or args.head != "mlp" or not 0 < args.keypoint_swap < 1):
-        raise C.DVKError(f"--keypoint-swap is a probability in (0, 1) for the keypoint MLPs (dvk, dvk_sub; "
-                         f"got {args.keypoint_swap} with {args.encoder}-{args.head})")
+    augment = C.keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
+    bottleneck = C.visual_bottleneck(args.encoder, args.head, args.visual_bottleneck)
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **({"first_frame": args.first_frame} if args.first_frame else {}),
-                **({"keypoint_swap": args.keypoint_swap} if args.keypoint_swap else {}),   # a record: 05 ignores it
+                **augment, **bottleneck,                          # augment: a record, 05 ignores it
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
@@ -346,7 +350,7 @@ def train(args, budget):
         losses = []
         for _ in range(cfg["steps"]):
             idx = minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
-            x = C.swap_keypoints(X[idx], args.keypoint_swap, gen) if args.keypoint_swap else X[idx]   # B x 2m
+            x = C.augment_keypoints(X[idx], gen, **augment) if augment else X[idx]        # B x 2m
             loss = model.loss(x, S[idx], Y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -2899,8 +2899,13 @@ class BCPolicy(nn.Module):
         self.in_dim = z + PROPRIO_DIM + (spec.get("history", 1) - 1) * len(history_columns(spec))  # + 04 --history
         self.register_buffer("in_mean", torch.zeros(self.in_dim))
         self.register_buffer("in_std", torch.ones(self.in_dim))
+        # 04 --visual-bottleneck D: the visual state passes a small MLP to D numbers before the head
+        # sees it (the shape of tests/probe_keypoints.py's pose probe, learnt here from the BC loss alone)
+        self.z, D = z, spec.get("visual_bottleneck", 0)
+        self.bottleneck = nn.Sequential(nn.Linear(z, 256), nn.ReLU(), nn.Linear(256, D)) if D else None
+        head_in = self.in_dim - z + D if D else self.in_dim
         if spec["head"] == "mlp":
-            self.head = MLPHead(self.in_dim, ACTION_DIM, tuple(spec["hidden"]), spec.get("grip", "mse"),
+            self.head = MLPHead(head_in, ACTION_DIM, tuple(spec["hidden"]), spec.get("grip", "mse"),
                                 spec.get("chunk", 1))
         else:
             self.head = RNNGMMHead(self.in_dim, ACTION_DIM, spec["rnn_hidden"], spec["rnn_layers"], spec["gmm_modes"])
@@ -2915,11 +2920,14 @@ class BCPolicy(nn.Module):
         self.in_std[-x.shape[1]:] = torch.where(std > 1e-6, std, torch.ones_like(std))
 
     def inputs(self, obs, proprio):
-        """B[ x L] x ... -> standardised B[ x L] x (z + 9)."""
+        """B[ x L] x ... -> standardised B[ x L] x (z + 9), or x (D + 9) through the visual bottleneck."""
         if self.image_encoder is not None:
             lead = obs.shape[:-3]
             obs = self.image_encoder(obs.reshape(-1, *obs.shape[-3:])).reshape(*lead, -1)
-        return (torch.cat([obs.float(), proprio.float()], -1) - self.in_mean) / self.in_std
+        x = (torch.cat([obs.float(), proprio.float()], -1) - self.in_mean) / self.in_std
+        if self.bottleneck is None:
+            return x
+        return torch.cat([self.bottleneck(x[..., :self.z]), x[..., self.z:]], -1)           # B x (D + 9)
 
     def loss(self, obs, proprio, actions):
         return self.head.loss(self.inputs(obs, proprio), actions)
@@ -2995,6 +3003,39 @@ def swap_keypoints(x, p: float, gen) -> torch.Tensor:
     donor = torch.randint(B, (B, m), generator=gen)                                 # B x m: whose keypoint
     swap = torch.rand(B, m, generator=gen) < p                                      # B x m
     return torch.where(swap[..., None], pairs[donor, torch.arange(m)], pairs).reshape(B, 2 * m)
+
+
+def keypoint_augmentation(encoder: str, head: str, swap: float, noise: float) -> dict:
+    """04's training-only keypoint augmentations, checked: {keypoint_swap: p, keypoint_noise: std} with
+    the ones in use (recorded in the policy's spec; 05 ignores them). Only the keypoint MLPs take them."""
+    used = {k: v for k, v in (("keypoint_swap", swap), ("keypoint_noise", noise)) if v}
+    if used and (encoder not in KEYPOINT_STATES or head != "mlp"):
+        raise DVKError(f"--keypoint-swap / --keypoint-noise are for the keypoint MLPs (dvk, dvk_sub), "
+                       f"not {encoder}-{head}; drop them")
+    if not 0 <= swap < 1 or not 0 <= noise < 2:
+        raise DVKError(f"--keypoint-swap is a probability in (0, 1) and --keypoint-noise a std in image units "
+                       f"(a patch is 2/grid wide) below 2; got {swap} and {noise}")
+    return used
+
+
+def visual_bottleneck(encoder: str, head: str, D: int) -> dict:
+    """04 --visual-bottleneck D, checked: {visual_bottleneck: D} for BCPolicy's spec, {} for none."""
+    if D and (encoder not in VIT_STATES or head != "mlp" or D < 1):
+        raise DVKError(f"--visual-bottleneck D (D >= 1) is for the MLP on a frozen-ViT state (dvk, dvk_sub, cls, "
+                       f"cls_gem), not {encoder}-{head} with D = {D}; drop it")
+    return {"visual_bottleneck": D} if D else {}
+
+
+def augment_keypoints(x, gen, keypoint_swap: float = 0.0, keypoint_noise: float = 0.0) -> torch.Tensor:
+    """B x 2m keypoint states of a training batch -> B x 2m: swap_keypoints with keypoint_swap, then
+    N(0, keypoint_noise^2) on every coordinate (04 --keypoint-noise), fresh for every row and step. The
+    keypoints of a still input (--first-frame only) take a few dozen values per object, one per demo;
+    noise spreads each into a cloud, so the MLP must answer smoothly between the demos' placements."""
+    if keypoint_swap:
+        x = swap_keypoints(x, keypoint_swap, gen)
+    if keypoint_noise:
+        x = x + keypoint_noise * torch.randn(x.shape, generator=gen)
+    return x
 
 
 def write_check_curve(run_dir: Path, log: list, kept: int | None) -> None:

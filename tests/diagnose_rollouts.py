@@ -10,6 +10,14 @@ rollout, drawn from a normal of that std (deg, mm; per rollout, as a keypoint re
 given view rather than from step to step): how well the pose must be read for BC to lift, to set
 beside what the keypoints carry (tests/probe_keypoints.py).
 
+--pose-probe FEATURES DEMOS (state-mlp only) gives the policy the pose read from the rollout's first frame:
+a PoseProbe (tests/probe_keypoints.py) fitted from the keypoints K(I) of the first 10 frames of every
+training demo (stage 02's keys in FEATURES, stage 03's FEATURES/references.npz) to the object's pose
+(yaw, xy; DEMOS' object_pose) and to which training object it is, applied live to K(I_0) of the
+rendered first frame (the ViT, grid and dtype of stage 02). A pose bottleneck: is what K(I_0) carries
+enough for State-MLP's head, i.e. is DVK-MLP's gap the mapping from 100 keypoint numbers to actions?
+Pose labels are used to fit the probe only (a diagnosis, not a method).
+
 --demos FOLDER rolls out at the yaws and xy placements of each object's first --rollouts demos
 instead: states the policy was trained on. A miss there is the fit's or the closed loop's; a miss
 only at 05's yaws, between the demos', is the policy's failure to interpolate.
@@ -21,6 +29,7 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -48,8 +57,10 @@ def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
 class MisreadPose:
     """The env as state-mlp reads it, with the object's yaw off by d_yaw (rad) and its xy by d_xy (m)."""
 
-    def __init__(self, env, d_yaw: float, d_xy):
+    def __init__(self, env, d_yaw: float, d_xy, folder: str | None = None):
         self.env, self.d_yaw, self.d_xy = env, d_yaw, np.asarray(d_xy)
+        if folder is not None:                                   # which object the policy's one-hot says
+            self.geometry = SimpleNamespace(folder=folder)
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -62,6 +73,37 @@ class MisreadPose:
         return pos + np.r_[self.d_xy, 0.0], turned
 
 
+class FirstFrameProbe:
+    """The pose bottleneck of --pose-probe: K(I_0) of a rollout's first frame -> the probe's pose and object."""
+
+    def __init__(self, features: Path, demos: Path, folders):
+        from probe_keypoints import PoseProbe, probed_frames
+        refs = C.load_npz(features / "references.npz", "03_cluster_references.py", require=("reference_features",))["reference_features"]
+        kp, pose, labels = [], [], []
+        for c, folder in enumerate(folders):
+            f = C.load_npz(features / f"{folder}.npz", "02_extract_features.py", require=("keys", "episode_starts"))
+            rows = probed_frames(f["episode_starts"])                                  # frames 0-9 of every demo
+            kp.append(C.keypoints_from_keys(f["keys"][rows], refs).flatten(1).numpy())   # E*10 x 2m
+            pose.append(C.object_state(C.load_demos(demos, folder)["object_pose"][rows], folder, [folder])[:, :4].numpy())
+            labels.append(np.full(len(rows), c))
+        self.folders, self.camera, self.image_size = list(folders), str(f["camera"]), int(f["demo_image_size"])
+        self.net = PoseProbe(np.concatenate(kp), np.concatenate(pose), np.concatenate(labels), len(folders))
+        self.vit = C.ViTStateEncoder("dvk", str(f["backbone"]), refs, int(f["image_size"]),
+                                     dtype={"bf16": torch.bfloat16, "fp32": torch.float32}[str(f["dtype"])])
+        print(f"pose probe: fitted on K(I) of {sum(map(len, kp))} first frames of {', '.join(folders)}", flush=True)
+
+    def misreading(self, env, yaw, xy):
+        """Reset env to the placement, read its first frame: (d_yaw rad, d_xy m, the object it reads)."""
+        env.set_next_placement(math.radians(yaw), xy)
+        obs = env.reset()
+        state, _ = self.vit(C.image_from_obs(obs)[None])                                 # 1 x 2m
+        pose, which = self.net(state.numpy())                                            # 1 x 4, 1
+        sin, cos, x, y = pose[0]
+        true = C.object_state(np.concatenate(env.object_pose())[None], "", [])[0].numpy()   # sin, cos, x, y
+        d_yaw = float(np.angle(np.exp(1j * (math.atan2(sin, cos) - math.atan2(true[0], true[1])))))
+        return d_yaw, np.array([x, y]) - true[2:], self.folders[int(which[0])]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("policy", type=Path, help="a policy.pt of 04_train_bc.py")
@@ -69,19 +111,25 @@ def main():
     p.add_argument("--rollouts", type=int, default=20, help="yaws per object, evenly over 360 deg")
     p.add_argument("--yaw-noise", type=float, default=0.0, help="state-mlp: std (deg) of a per-rollout error in the yaw it reads")
     p.add_argument("--xy-noise", type=float, default=0.0, help="state-mlp: std (mm) of a per-rollout error in the xy it reads")
-    p.add_argument("--seed", type=int, default=0, help="seed of the misreadings")
+    p.add_argument("--seed", type=int, default=0, help="seed of the misreadings and of the pose probe's fit")
+    p.add_argument("--pose-probe", nargs=2, type=Path, metavar=("FEATURES", "DEMOS"), help="state-mlp: read the pose "
+                   "from the first frame's keypoints by a probe fitted on these stage-02 features and stage-01 demos")
     p.add_argument("--demos", type=Path, help="roll out at the yaws and xy of each object's first --rollouts demos "
                    "in this stage-01 folder (training states) instead of 05's even yaws")
     args = p.parse_args()
     torch.set_num_threads(1)
     model, meta = C.load_policy(args.policy, "04_train_bc.py")
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
-    if vision and (args.yaw_noise or args.xy_noise):
-        raise C.DVKError("--yaw-noise / --xy-noise misread the privileged state: pass a state-mlp policy.pt")
+    if vision and (args.yaw_noise or args.xy_noise or args.pose_probe):
+        raise C.DVKError("--yaw-noise / --xy-noise / --pose-probe misread the privileged state: pass a state-mlp policy.pt")
     rng = np.random.default_rng(args.seed)
+    torch.manual_seed(args.seed)                                  # the probe's weights and minibatches
+    probe = FirstFrameProbe(*args.pose_probe, meta["train_objects"]) if args.pose_probe else None
+    misread_any = bool(args.yaw_noise or args.xy_noise or probe)
     lifted = {}
     for name in args.objects:
-        env = C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta))
+        env = (C.make_env(name, probe.image_size, render=True, camera=probe.camera) if probe else
+               C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta)))
         expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
         policy = C.make_live_policy(model, meta)
         if args.demos:                                           # the demos' own placements (radians, m)
@@ -98,22 +146,24 @@ def main():
                 rollout(env, expert.act, yaw, lambda: expert.start(plan), xy)
                 target = expert.target.copy()
             d_yaw, d_xy = rng.normal(0, math.radians(args.yaw_noise)), rng.normal(0, args.xy_noise / 1000, 2)
-            policy.reset(0, MisreadPose(env, d_yaw, d_xy) if args.yaw_noise or args.xy_noise else env, yaw)
+            read_as = probe.misreading(env, yaw, xy) if probe else (d_yaw, d_xy, None)
+            d_yaw, d_xy = read_as[:2]
+            policy.reset(0, MisreadPose(env, *read_as) if misread_any else env, yaw)
             ok, eef, grip = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
             lifted.setdefault(name, []).append(ok)
             close = int(np.argmax(grip > 0.5)) if (grip > 0.5).any() else None
             miss = ("never closed" if close is None else
                     f"closed at step {close}, {1000 * np.linalg.norm(eef[close] - target):.0f} mm from the expert's point"
                     if target is not None else f"closed at step {close}")
-            misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off)"
-                       if args.yaw_noise or args.xy_noise else "")
+            misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off"
+                       + (f", as {C.display_name(read_as[2])}" if probe else "") + ")" if misread_any else "")
             print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)
         env.close()
     for name, oks in [*lifted.items(), ("all", sum(lifted.values(), []))]:
         k, n = sum(oks), len(oks)
         lo, hi = C.wilson(k, n)
         print(f"{name:>12s}: lifts {k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]"
-              f" (yaw misread std {args.yaw_noise:g} deg, xy {args.xy_noise:g} mm)")
+              + (" (pose read by the probe from K(I_0))" if probe else f" (yaw misread std {args.yaw_noise:g} deg, xy {args.xy_noise:g} mm)"))
 
 
 if __name__ == "__main__":

@@ -36,6 +36,38 @@ def held_out(starts, frames=FRAMES):
     return np.repeat(np.arange(len(starts) - 1), frames) % 5 == 0
 
 
+class PoseProbe:
+    """A small MLP fitted from keypoints K(I) (E x 2m) to the object's pose (sin yaw, cos yaw, x, y:
+    E x 4) and, given labels (E ints, which of n_classes objects), also to which object it is. Inputs
+    and targets standardized on the fitted rows; Adam 1e-3, batches of 64."""
+
+    def __init__(self, kp, pose, labels=None, n_classes=0, steps=3000, hidden=256):
+        self.xm, self.xs, self.ym, self.ys = kp.mean(0), kp.std(0) + 1e-6, pose.mean(0), pose.std(0)
+        X = torch.tensor((kp - self.xm) / self.xs, dtype=torch.float32)
+        Y = torch.tensor((pose - self.ym) / self.ys, dtype=torch.float32)
+        L = None if labels is None else torch.as_tensor(labels, dtype=torch.long)
+        self.net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 4 + n_classes))
+        opt = torch.optim.Adam(self.net.parameters(), 1e-3)
+        for _ in range(steps):
+            b = torch.randint(len(X), (64,))
+            out = self.net(X[b])                                                     # 64 x (4 + n_classes)
+            loss = ((out[:, :4] - Y[b]) ** 2).mean()
+            if n_classes:
+                loss = loss + torch.nn.functional.cross_entropy(out[:, 4:], L[b])
+            opt.zero_grad(), loss.backward(), opt.step()
+
+    @torch.no_grad()
+    def __call__(self, kp):
+        """E x 2m keypoints -> (E x 4 pose as fitted: sin, cos, x, y; E class indices, or None)."""
+        out = self.net(torch.tensor((np.asarray(kp) - self.xm) / self.xs, dtype=torch.float32)).numpy()
+        return out[:, :4] * self.ys + self.ym, (out[:, 4:].argmax(1) if out.shape[1] > 4 else None)
+
+
+def yaw_error_deg(p, y):
+    """|yaw(p) - yaw(y)| in degrees, wrapped to [0, 180], rows of (sin, cos, ...)."""
+    return np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(p[:, 0], p[:, 1]) - np.arctan2(y[:, 0], y[:, 1]))))))
+
+
 def probe(keys, pose, starts, refs, folder, frames=FRAMES, steps=3000, subpatch=False, offset=0):
     """keys: T x N x N x D of every frame, or of probed_frames(starts) only (then len(keys) is E * frames)."""
     idx = probed_frames(starts, frames, offset)
@@ -44,20 +76,11 @@ def probe(keys, pose, starts, refs, folder, frames=FRAMES, steps=3000, subpatch=
     y = C.object_state(pose[idx], folder, [folder])[:, :4].numpy()                 # sin, cos, x, y
     test = held_out(starts, frames)
     train = ~test
-    xm, xs, ym, ys = kp[train].mean(0), kp[train].std(0) + 1e-6, y[train].mean(0), y[train].std(0)
-    X, Y = torch.tensor((kp - xm) / xs, dtype=torch.float32), torch.tensor((y - ym) / ys, dtype=torch.float32)
-    net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 4))
-    opt = torch.optim.Adam(net.parameters(), 1e-3)
-    Xt, Yt = X[train], Y[train]
-    for _ in range(steps):
-        b = torch.randint(len(Xt), (64,))
-        loss = ((net(Xt[b]) - Yt[b]) ** 2).mean()
-        opt.zero_grad(), loss.backward(), opt.step()
-    with torch.no_grad():
-        p = net(X[test]).numpy() * ys + ym
-    yaw_err = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(p[:, 0], p[:, 1]) - np.arctan2(y[test, 0], y[test, 1]))))))
+    net = PoseProbe(kp[train], y[train], steps=steps)
+    p, _ = net(kp[test])
+    yaw_err = yaw_error_deg(p, y[test])
     xy_err = 1000 * np.linalg.norm(p[:, 2:] - y[test, 2:], axis=1)
-    xy_mean_err = 1000 * np.linalg.norm(y[test, 2:] - ym[2:], axis=1)
+    xy_mean_err = 1000 * np.linalg.norm(y[test, 2:] - net.ym[2:], axis=1)
     first = C.keypoints_from_keys(probed[::frames], refs, subpatch=subpatch).numpy()    # E x m x 2, frame `offset`
     moving = int((first.std(0).max(1) > 0.05).sum())
     return yaw_err, xy_err, xy_mean_err, moving, first.shape[1]

@@ -54,9 +54,7 @@ def test_object_state_reads_yaw_xy_and_which_object():
 def test_misread_pose_shifts_the_yaw_and_xy_state_mlp_reads():
     """tests/diagnose_rollouts.py --yaw-noise / --xy-noise: the pose of a real placed object, read
     through MisreadPose, gives object_state the yaw + d_yaw and the xy + d_xy, and the sim is untouched."""
-    spec = importlib.util.spec_from_file_location("diagnose_rollouts", ROOT / "tests" / "diagnose_rollouts.py")
-    diag = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(diag)
+    diag = diagnosis_tool("diagnose_rollouts")
     env = C.make_env("Mug D", 64, render=False)
     try:
         env.set_next_placement(math.radians(100))
@@ -69,6 +67,50 @@ def test_misread_pose_shifts_the_yaw_and_xy_state_mlp_reads():
         assert C.object_state(np.concatenate(env.object_pose()), "x", ["x"])[0].tolist() == true.tolist()
     finally:
         env.close()
+
+
+def diagnosis_tool(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tests" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_pose_probe_recovers_a_planted_pose_and_object():
+    """tests/probe_keypoints.py's PoseProbe: keypoints that are a planted function of the pose plus an
+    offset per object -> on held-out rows the yaw to < 3 deg, the xy to < 1.5 mm and every object right."""
+    rng = np.random.default_rng(0)
+    E, m = 600, 10
+    yaw, xy, obj = rng.uniform(-np.pi, np.pi, E), rng.uniform(-0.01, 0.01, (E, 2)), rng.integers(0, 3, E)
+    pose = np.column_stack([np.sin(yaw), np.cos(yaw), xy])                             # E x 4
+    kp = np.tanh(pose * [1, 1, 40, 40] @ rng.normal(0, 0.5, (4, 2 * m)) + rng.normal(0, 1, (3, 2 * m))[obj])
+    kp = kp + rng.normal(0, 0.002, kp.shape)                                           # E x 2m, in [-1, 1]
+    torch.manual_seed(0)
+    probe = diagnosis_tool("probe_keypoints")
+    net = probe.PoseProbe(kp[:500], pose[:500], obj[:500], 3)
+    read, which = net(kp[500:])
+    assert np.median(probe.yaw_error_deg(read, pose[500:])) < 3.0
+    assert np.median(1000 * np.linalg.norm(read[:, 2:] - pose[500:, 2:], axis=1)) < 1.5
+    assert (which == obj[500:]).all()
+
+
+def test_first_frame_probe_reads_a_demo_placement_live(chain):
+    """--pose-probe: fitted on the tiny chain's stage-02 keys, the probe run on K(I_0) of a LIVE render of
+    a demo's own placement reads that demo's pose (a fitted point: within 4 deg and 2 mm) and object, so
+    the live first frame gives the keypoints stage 02 saved; MisreadPose then names that object."""
+    diag = diagnosis_tool("diagnose_rollouts")
+    folders = [C.folder_name(n) for n in ("Mug D", "Screwdriver")]
+    torch.manual_seed(0)
+    probe = diag.FirstFrameProbe(chain["features"], chain["demos"], folders)
+    demo = C.load_demos(chain["demos"], "Screwdriver")
+    env = C.make_env("Screwdriver", probe.image_size, render=True, camera=probe.camera)
+    try:
+        d_yaw, d_xy, folder = probe.misreading(env, math.degrees(demo["yaw"][1]), demo["xy"][1])
+    finally:
+        env.close()
+    assert abs(math.degrees(d_yaw)) < 4.0 and 1000 * np.linalg.norm(d_xy) < 2.0, (math.degrees(d_yaw), d_xy)
+    assert folder == folders[1]
+    assert diag.MisreadPose(env, d_yaw, d_xy, folder).geometry.folder == folders[1]
 
 
 def test_chunk_targets_stay_inside_their_episode():
@@ -312,33 +354,50 @@ def test_keypoint_swap_moves_whole_keypoints_between_rows():
     assert torch.equal(out, again)
 
 
+def test_keypoint_noise_is_a_fresh_gaussian_of_the_given_std():
+    """common.augment_keypoints (04 --keypoint-noise): N(0, std^2) on every coordinate, a new draw per
+    call; with std 0 and no swap the batch comes back unchanged."""
+    x = torch.linspace(-1, 1, 20).repeat(5000, 1)                                  # B x 2m, every row alike
+    gen = torch.Generator().manual_seed(0)
+    a, b = C.augment_keypoints(x, gen, keypoint_noise=0.1), C.augment_keypoints(x, gen, keypoint_noise=0.1)
+    assert (a - x).std().item() == pytest.approx(0.1, rel=0.02) and abs((a - x).mean().item()) < 0.002
+    assert (a - x).std(0).min().item() > 0.095                                     # every coordinate, not a few
+    assert not torch.equal(a, b)
+    assert torch.equal(C.augment_keypoints(x, gen), x)
+
+
 def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
-    """04 --keypoint-swap trains the tiny DVK-MLP and records its probability in the policy's spec
+    """04 --keypoint-swap (with --keypoint-noise) trains the tiny DVK-MLP and records both in the policy's spec
     (05 runs the policy as any other); on state-mlp, which has no keypoints, it is a one-line error
     that leaves no run folder behind."""
     common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
               "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--eval-rollouts", 0]
-    run("04_train_bc.py", *common, "--keypoint-swap", 0.2, "--name", "swap")
+    run("04_train_bc.py", *common, "--keypoint-swap", 0.2, "--keypoint-noise", 0.05, "--name", "swap")
     _, meta = C.load_policy(tmp_path / "swap" / "policy.pt", "04")
-    assert meta["spec"]["keypoint_swap"] == 0.2 and meta["epoch"] == 20
+    assert meta["spec"]["keypoint_swap"] == 0.2 and meta["spec"]["keypoint_noise"] == 0.05 and meta["epoch"] == 20
     losses = [json.loads(l)["loss"] for l in (tmp_path / "swap" / "train_log.jsonl").read_text().splitlines()]
     assert np.isfinite(losses).all() and losses[-1] < losses[0]
     line = user_error("04_train_bc.py", *common, "--encoder", "state", "--keypoint-swap", 0.2)
     assert "--keypoint-swap" in line and "state" in line
+    assert "--keypoint-noise" in user_error("04_train_bc.py", *common, "--keypoint-noise", -0.1)
     assert not (tmp_path / "inter_state-mlp_s0").exists()                     # refused before any run folder
 
 
 def test_first_frame_only_trains_and_rolls_out(chain, tmp_path):
-    """04 --first-frame only trains the tiny DVK-MLP on K(I_0) alone (its input is 2m wide, as the
-    plain policy's), records the mode in its spec and runs its rollout check in the real env; on
-    state-mlp, which has no frozen-ViT state, it is a one-line error that leaves no run folder."""
+    """04 --first-frame only (with --visual-bottleneck 8) trains the tiny DVK-MLP on K(I_0) alone (its
+    input is 2m wide, as the plain policy's, squeezed to 8 numbers before the head), records both in
+    its spec and runs its rollout check in the real env; on state-mlp, which has no frozen-ViT state,
+    either is a one-line error that leaves no run folder."""
     common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
               "--references", chain["features"] / "references.npz", "--runs", tmp_path]
-    run("04_train_bc.py", *common, "--first-frame", "only", "--name", "first")
+    run("04_train_bc.py", *common, "--first-frame", "only", "--visual-bottleneck", 8, "--name", "first")
     model, meta = C.load_policy(tmp_path / "first" / "policy.pt", "04")
     m = len(meta["references"])
     assert meta["spec"]["first_frame"] == "only" and meta["spec"]["state_dim"] == 2 * m
+    assert meta["spec"]["visual_bottleneck"] == 8 and model.bottleneck[0].in_features == 2 * m
+    assert model.head.net[0].in_features == 8 + C.PROPRIO_DIM                    # the head sees 8 visual numbers
     assert meta["selection"]["lifts"] and meta["epoch"] == 20                  # the check ran closed loop
     line = user_error("04_train_bc.py", *common, "--encoder", "state", "--first-frame", "only")
     assert "--first-frame" in line and "state" in line
+    assert "--visual-bottleneck" in user_error("04_train_bc.py", *common, "--encoder", "state", "--visual-bottleneck", 8)
     assert not (tmp_path / "inter_state-mlp_s0").exists()
