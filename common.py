@@ -3221,7 +3221,7 @@ def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None) -> 
     if model.spec["encoder"] in VIT_STATES:
         # the dtype stage 02 computed the training features in: the live K(I) then equals 04's
         # offline K(I) (the ViT's output for a frame does not depend on its batch)
-        dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}[meta.get("vit_dtype", "bf16")]
+        dtype = MATMUL_DTYPES[meta.get("vit_dtype", "bf16")]
         refs = meta["references_digest"] if model.spec["encoder"] in KEYPOINT_STATES else None   # [CLS]: unused
         key = (model.spec["encoder"], meta["backbone"], refs, meta["vit_image_size"], dtype)
         cache = {} if cache is None else cache

@@ -89,7 +89,7 @@ class FirstFrameProbe:
         self.folders, self.camera, self.image_size = list(folders), str(f["camera"]), int(f["demo_image_size"])
         self.net = PoseProbe(np.concatenate(kp), np.concatenate(pose), np.concatenate(labels), len(folders))
         self.vit = C.ViTStateEncoder("dvk", str(f["backbone"]), refs, int(f["image_size"]),
-                                     dtype={"bf16": torch.bfloat16, "fp32": torch.float32}[str(f["dtype"])])
+                                     dtype=C.MATMUL_DTYPES[str(f["dtype"])])
         print(f"pose probe: fitted on K(I) of {sum(map(len, kp))} first frames of {', '.join(folders)}", flush=True)
 
     def misreading(self, env, yaw, xy):
@@ -122,6 +122,8 @@ def main():
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
     if vision and (args.yaw_noise or args.xy_noise or args.pose_probe):
         raise C.DVKError("--yaw-noise / --xy-noise / --pose-probe misread the privileged state: pass a state-mlp policy.pt")
+    if args.pose_probe and (args.yaw_noise or args.xy_noise):
+        raise C.DVKError("--pose-probe reads the pose from the first frame; drop --yaw-noise / --xy-noise")
     rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)                                  # the probe's weights and minibatches
     probe = FirstFrameProbe(*args.pose_probe, meta["train_objects"]) if args.pose_probe else None
