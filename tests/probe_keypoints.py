@@ -4,7 +4,9 @@ tested on the other episodes' frames. Also counts the keypoints that move across
 
     python tests/probe_keypoints.py --features features --demos demos --references features/references.npz
     python tests/probe_keypoints.py --demos demos --references features/references.npz --vit-image-size 448
+    python tests/probe_keypoints.py --features features --demos demos --references features/references.npz --grasp
 
+--grasp also probes the grasp point, where each demo's hand closed (a target from the demos alone).
 --recluster also probes with references clustered from the probed frames themselves (at that grid).
 --vit-image-size computes the keys of the probed frames here (the same ViT and dtype as stage 02,
 at that input side: 448 px gives a 32 x 32 grid) instead of reading stage 02's, to measure what a
@@ -38,34 +40,60 @@ def held_out(starts, frames=FRAMES):
 
 class PoseProbe:
     """A small MLP fitted from keypoints K(I) (E x 2m) to the object's pose (sin yaw, cos yaw, x, y:
-    E x 4) and, given labels (E ints, which of n_classes objects), also to which object it is. Inputs
-    and targets standardized on the fitted rows; Adam 1e-3, batches of 64."""
+    E x 4; or any E x d target, e.g. the grasp point) and, given labels (E ints, which of n_classes
+    objects), also to which object it is. Inputs and targets standardized on the fitted rows; Adam
+    1e-3, batches of 64."""
 
     def __init__(self, kp, pose, labels=None, n_classes=0, steps=3000, hidden=256):
         self.xm, self.xs, self.ym, self.ys = kp.mean(0), kp.std(0) + 1e-6, pose.mean(0), pose.std(0)
         X = torch.tensor((kp - self.xm) / self.xs, dtype=torch.float32)
         Y = torch.tensor((pose - self.ym) / self.ys, dtype=torch.float32)
         L = None if labels is None else torch.as_tensor(labels, dtype=torch.long)
-        self.net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 4 + n_classes))
+        self.d = d = Y.shape[1]
+        self.net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, d + n_classes))
         opt = torch.optim.Adam(self.net.parameters(), 1e-3)
         for _ in range(steps):
             b = torch.randint(len(X), (64,))
-            out = self.net(X[b])                                                     # 64 x (4 + n_classes)
-            loss = ((out[:, :4] - Y[b]) ** 2).mean()
+            out = self.net(X[b])                                                     # 64 x (d + n_classes)
+            loss = ((out[:, :d] - Y[b]) ** 2).mean()
             if n_classes:
-                loss = loss + torch.nn.functional.cross_entropy(out[:, 4:], L[b])
+                loss = loss + torch.nn.functional.cross_entropy(out[:, d:], L[b])
             opt.zero_grad(), loss.backward(), opt.step()
 
     @torch.no_grad()
     def __call__(self, kp):
-        """E x 2m keypoints -> (E x 4 pose as fitted: sin, cos, x, y; E class indices, or None)."""
+        """E x 2m keypoints -> (E x d target as fitted, e.g. sin, cos, x, y; E class indices, or None)."""
         out = self.net(torch.tensor((np.asarray(kp) - self.xm) / self.xs, dtype=torch.float32)).numpy()
-        return out[:, :4] * self.ys + self.ym, (out[:, 4:].argmax(1) if out.shape[1] > 4 else None)
+        return out[:, :self.d] * self.ys + self.ym, (out[:, self.d:].argmax(1) if out.shape[1] > self.d else None)
 
 
 def yaw_error_deg(p, y):
     """|yaw(p) - yaw(y)| in degrees, wrapped to [0, 180], rows of (sin, cos, ...)."""
     return np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(p[:, 0], p[:, 1]) - np.arctan2(y[:, 0], y[:, 1]))))))
+
+
+def grasp_points(actions, proprio, starts) -> np.ndarray:
+    """E x 3: where each demo's hand closed, the eef position at its first close command (grip > 0.5;
+    the last frame if it never closes). A target any demonstration carries, without the simulator."""
+    out = []
+    for s, e in zip(starts[:-1], starts[1:]):
+        close = np.flatnonzero(np.asarray(actions[s:e, 3]) > 0.5)
+        out.append(np.asarray(proprio[s + (close[0] if len(close) else e - s - 1), :3], np.float64))
+    return np.array(out)
+
+
+def probe_grasp(keys, demo, refs, frames=FRAMES, steps=3000):
+    """As probe(), with the demo's grasp point (grasp_points) as the target: (xyz error mm of the held-out
+    frames, the error of predicting the fitted mean)."""
+    starts = demo["episode_starts"]
+    idx = probed_frames(starts, frames)
+    probed = keys if len(keys) == len(idx) else keys[idx]
+    kp = C.keypoints_from_keys(probed, refs).flatten(1).numpy()                     # E*frames x 2m
+    y = np.repeat(grasp_points(demo["actions"], demo["proprio"], starts), frames, axis=0)   # E*frames x 3
+    test = held_out(starts, frames)
+    net = PoseProbe(kp[~test], y[~test], steps=steps)
+    p, _ = net(kp[test])
+    return 1000 * np.linalg.norm(p - y[test], axis=1), 1000 * np.linalg.norm(y[test] - net.ym, axis=1)
 
 
 def probe(keys, pose, starts, refs, folder, frames=FRAMES, steps=3000, subpatch=False, offset=0):
@@ -100,6 +128,8 @@ def main():
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--offset", type=int, nargs="+", default=[0], help="probe frames OFFSET .. OFFSET + 9 of each episode "
                    "(several: one probe each; 0 = the arm far away, ~50 = the hand at the object)")
+    p.add_argument("--grasp", action="store_true", help="also probe the grasp point: where each demo's hand "
+                   "closed (eef xyz at its first close command), a target from the demonstration alone")
     p.add_argument("--recluster", action="store_true", help="also probe with references clustered here (stage 03's "
                    "K-Means + vote, M, m, tau of the paper) from the probed frames' own keys and saliency, training episodes only")
     args = p.parse_args()
@@ -121,6 +151,10 @@ def main():
             f = C.load_npz(args.features / f"{folder}.npz", "02_extract_features.py", require=("keys", "saliency"))
             keys, sal = f["keys"], f["saliency"]
         probed[name] = demo, keys, sal
+    for name, (demo, keys, _) in probed.items() if args.grasp else ():
+        err, mean_err = probe_grasp(keys, demo, refs)
+        print(f"{name:>12s} grasp point: error median {np.median(err):.1f} mm (90th percentile {np.percentile(err, 90):.1f}; "
+              f"the training mean: {np.median(mean_err):.1f} mm)", flush=True)
     reference_sets = {"": refs}
     if args.recluster:
         reference_sets[", re-clustered"] = recluster(probed)

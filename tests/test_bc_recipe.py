@@ -94,6 +94,15 @@ def test_pose_probe_recovers_a_planted_pose_and_object():
     assert (which == obj[500:]).all()
 
 
+def test_grasp_points_are_where_each_demo_first_closes():
+    """probe_keypoints.grasp_points: the eef xyz at each episode's first close command (grip > 0.5),
+    the episode's last frame where it never closes."""
+    actions = np.zeros((7, 4)); actions[[2, 3], 3] = 1.0; actions[1, 3] = 0.4        # episode 0: frames 0-4
+    proprio = np.arange(7 * 9, dtype=float).reshape(7, 9)                             # episode 1: frames 5-6
+    g = diagnosis_tool("probe_keypoints").grasp_points(actions, proprio, np.array([0, 5, 7]))
+    assert g.tolist() == [proprio[2, :3].tolist(), proprio[6, :3].tolist()]
+
+
 def test_first_frame_probe_reads_a_demo_placement_live(chain):
     """--pose-probe: fitted on the tiny chain's stage-02 keys, the probe run on K(I_0) of a LIVE render of
     a demo's own placement reads that demo's pose (a fitted point: within 4 deg and 2 mm) and object, so
