@@ -125,6 +125,7 @@ def parse_args():
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--lr", type=float, help="override the preset's Adam learning rate (on a resumed run: from its next epoch)")
+    p.add_argument("--weight-decay", type=float, help="AdamW's decoupled weight decay (default none: the paper's Adam)")
     p.add_argument("--eval-every", type=int, help="override: roll out every k epochs")
     p.add_argument("--eval-rollouts", type=int, help="override: rollouts per training object per check (0: none)")
     p.add_argument("--envs", type=int, default=4, help="environments stepped in lockstep per object during checks")
@@ -267,11 +268,10 @@ def train(args, budget):
     image = args.encoder in C.IMAGE_ENCODERS
     cfg = {**TRAIN[args.preset], **(IMAGE[args.preset] if image else {}),
            **(RNN[args.preset] if args.head == "rnn" else {"seq_len": 0})}
-    for k in ("epochs", "eval_every", "eval_rollouts", "hidden", "lr"):
+    for k in ("epochs", "eval_every", "eval_rollouts", "hidden", "lr", "weight_decay"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
-    if not cfg["lr"] > 0:
-        raise C.DVKError(f"--lr is Adam's step size: a positive number (got {cfg['lr']})")
+    C.check_optimizer(cfg["lr"], cfg.get("weight_decay", 0.0))
     names = C.demo_objects(args.demos, args.objects) or training_objects(args)   # an .hdf5: its object
     intra = args.benchmark == "intra"
     args.references = args.references or C.default_references(args.benchmark, args.fold, args.features)
@@ -320,7 +320,7 @@ def train(args, budget):
     print(f"{C.method_label(method)}: {len(X)} frames ({len(starts) - 1} episodes) of {', '.join(names)}; "
           f"visual input {tuple(X.shape[1:])}, policy input {model.in_dim}, "
           f"{sum(p.numel() for p in model.parameters() if p.requires_grad):,} trainable weights, {camera} camera {camera_size} px")
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg["lr"], fused=True)  # one kernel per step
+    opt = C.make_optimizer([p for p in model.parameters() if p.requires_grad], cfg["lr"], cfg.get("weight_decay", 0.0))
     meta = dict(method=method, encoder=args.encoder, head=args.head,
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,

@@ -3005,6 +3005,23 @@ def swap_keypoints(x, p: float, gen) -> torch.Tensor:
     return torch.where(swap[..., None], pairs[donor, torch.arange(m)], pairs).reshape(B, 2 * m)
 
 
+def check_optimizer(lr: float, weight_decay: float = 0.0) -> None:
+    """04 --lr / --weight-decay, checked before any data is read (make_optimizer checks again)."""
+    if not lr > 0 or not 0 <= weight_decay < 1 / lr:
+        raise DVKError(f"--lr is Adam's step size, a positive number, and --weight-decay a decay rate in [0, 1/lr); "
+                       f"got {lr} and {weight_decay}")
+
+
+def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Optimizer:
+    """04's optimizer, checked: the paper's Adam, or AdamW with decoupled weight decay (04 --weight-decay
+    WD: every step shrinks each weight by lr x WD, a pull towards smaller weights and so a smoother map
+    from the visual state to the action between the demos' placements). Fused: one kernel per step."""
+    check_optimizer(lr, weight_decay)
+    if weight_decay:
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def keypoint_augmentation(encoder: str, head: str, swap: float, noise: float) -> dict:
     """04's training-only keypoint augmentations, checked: {keypoint_swap: p, keypoint_noise: std} with
     the ones in use (recorded in the policy's spec; 05 ignores them). Only the keypoint MLPs take them."""

@@ -410,3 +410,36 @@ def test_first_frame_only_trains_and_rolls_out(chain, tmp_path):
     assert "--first-frame" in line and "state" in line
     assert "--visual-bottleneck" in user_error("04_train_bc.py", *common, "--encoder", "state", "--visual-bottleneck", 8)
     assert not (tmp_path / "inter_state-mlp_s0").exists()
+
+
+def test_weight_decay_shrinks_weights_that_get_no_gradient():
+    """common.make_optimizer: with --weight-decay WD it is AdamW, whose decoupled decay multiplies a
+    weight by (1 - lr WD) every step even where the loss gives it no gradient (Adam's own step is then
+    0); without it the paper's Adam, which leaves such a weight where it is."""
+    for wd, factor in ((0.5, (1 - 1e-2 * 0.5) ** 10), (0.0, 1.0)):
+        w = torch.nn.Parameter(torch.full((3,), 2.0))
+        opt = C.make_optimizer([w], 1e-2, wd)
+        for _ in range(10):
+            opt.zero_grad()
+            (0.0 * w).sum().backward()
+            opt.step()
+        assert type(opt) is (torch.optim.AdamW if wd else torch.optim.Adam)
+        assert torch.allclose(w.detach(), torch.full((3,), 2.0 * factor), rtol=1e-6), (wd, w)
+
+
+def test_weight_decay_trains_smaller_weights(chain, tmp_path):
+    """04 --weight-decay trains the tiny DVK-MLP (seed 0, as the chain's own policy) to smaller weights
+    than the chain's run without it, records the rate in the policy's config, and a negative rate is
+    a one-line error that leaves no run folder."""
+    common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
+              "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--eval-rollouts", 0]
+    run("04_train_bc.py", *common, "--weight-decay", 5, "--name", "wd")
+    decayed, meta = C.load_policy(tmp_path / "wd" / "policy.pt", "04")
+    plain, plain_meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
+    assert meta["config"]["weight_decay"] == 5 and "weight_decay" not in plain_meta["config"]
+    norm = lambda model: sum(float((p.detach() ** 2).sum()) for p in model.head.parameters()) ** 0.5
+    assert norm(decayed) < 0.7 * norm(plain), (norm(decayed), norm(plain))
+    losses = [json.loads(l)["loss"] for l in (tmp_path / "wd" / "train_log.jsonl").read_text().splitlines()]
+    assert np.isfinite(losses).all() and losses[-1] < losses[0]
+    assert "--weight-decay" in user_error("04_train_bc.py", *common, "--weight-decay", -1, "--name", "bad")
+    assert not (tmp_path / "bad").exists()
