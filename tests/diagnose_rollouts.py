@@ -20,7 +20,9 @@ Pose labels are used to fit the probe only (a diagnosis, not a method).
 
 --demos FOLDER rolls out at the yaws and xy placements of each object's first --rollouts demos
 instead: states the policy was trained on. A miss there is the fit's or the closed loop's; a miss
-only at 05's yaws, between the demos', is the policy's failure to interpolate.
+only at 05's yaws, between the demos', is the policy's failure to interpolate. With --centre the
+demos' yaws but the object at the centre, as 05 places it: the same yaw, moved by the demo's xy
+jitter (up to 1 cm).
 
 A diagnosis tool, not a test: state-mlp runs without a camera; vision policies render at the
 policy's camera size. Yaws as 05_evaluate.py's (0, 360/R, ...).
@@ -104,6 +106,15 @@ class FirstFrameProbe:
         return d_yaw, np.array([x, y]) - true[2:], self.folders[int(which[0])]
 
 
+def placements(name: str, n: int, demos: Path | None = None, centre: bool = False) -> list:
+    """(yaw deg, xy m) of each rollout: 05's n even yaws at the centre, or the yaws and xy of the
+    object's first n demos in the folder `demos` (with centre: their yaws, at the centre)."""
+    if demos is None:
+        return [(yaw, (0.0, 0.0)) for yaw in C.even_yaws(n)]
+    demo = C.load_demos(demos, name)
+    return [(math.degrees(y) % 360, (0.0, 0.0) if centre else tuple(xy)) for y, xy in zip(demo["yaw"][:n], demo["xy"])]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("policy", type=Path, help="a policy.pt of 04_train_bc.py")
@@ -116,12 +127,16 @@ def main():
                    "from the first frame's keypoints by a probe fitted on these stage-02 features and stage-01 demos")
     p.add_argument("--demos", type=Path, help="roll out at the yaws and xy of each object's first --rollouts demos "
                    "in this stage-01 folder (training states) instead of 05's even yaws")
+    p.add_argument("--centre", action="store_true", help="with --demos: the demos' yaws, but the object at the "
+                   "centre as 05 places it (the xy the demos jittered by up to 1 cm set to 0)")
     args = p.parse_args()
     torch.set_num_threads(1)
     model, meta = C.load_policy(args.policy, "04_train_bc.py")
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
     if vision and (args.yaw_noise or args.xy_noise or args.pose_probe):
         raise C.DVKError("--yaw-noise / --xy-noise / --pose-probe misread the privileged state: pass a state-mlp policy.pt")
+    if args.centre and not args.demos:
+        raise C.DVKError("--centre moves the demos' placements to the centre: pass --demos FOLDER too")
     if args.pose_probe and (args.yaw_noise or args.xy_noise):
         raise C.DVKError("--pose-probe reads the pose from the first frame; drop --yaw-noise / --xy-noise")
     rng = np.random.default_rng(args.seed)
@@ -134,12 +149,7 @@ def main():
                C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta)))
         expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
         policy = C.make_live_policy(model, meta)
-        if args.demos:                                           # the demos' own placements (radians, m)
-            demo = C.load_demos(args.demos, name)
-            placements = [(math.degrees(y) % 360, xy) for y, xy in zip(demo["yaw"][:args.rollouts], demo["xy"])]
-        else:
-            placements = [(yaw, (0.0, 0.0)) for yaw in C.even_yaws(args.rollouts)]
-        for yaw, xy in placements:
+        for yaw, xy in placements(name, args.rollouts, args.demos, args.centre):
             plan, _ = expert.plan(math.radians(yaw), xy)
             how = "no pinch lifts" if plan is None else (f"{plan.grasp.kind if plan.grasp else '?'} #{plan.candidate_index + 1}"
                                                          + (f", turned {math.degrees(plan.turn):+.0f} deg first" if plan.turn else ""))

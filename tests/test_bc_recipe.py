@@ -443,3 +443,17 @@ def test_weight_decay_trains_smaller_weights(chain, tmp_path):
     assert np.isfinite(losses).all() and losses[-1] < losses[0]
     assert "--weight-decay" in user_error("04_train_bc.py", *common, "--weight-decay", -1, "--name", "bad")
     assert not (tmp_path / "bad").exists()
+
+
+def test_diagnosis_placements_at_the_demos_and_at_the_centre(tiny_demos):
+    """diagnose_rollouts.placements: 05's even yaws at the centre; with a demos folder each demo's own
+    yaw and xy; with --centre the same yaws with the xy set to the centre (the 1 cm test)."""
+    tool = diagnosis_tool("diagnose_rollouts")
+    demos, _ = tiny_demos
+    demo = C.load_demos(demos, "Mug D")
+    even = tool.placements("Mug D", 4)
+    assert [y for y, _ in even] == list(C.even_yaws(4)) and all(xy == (0.0, 0.0) for _, xy in even)
+    own, centre = tool.placements("Mug D", 2, demos), tool.placements("Mug D", 2, demos, centre=True)
+    assert [y for y, _ in own] == [y for y, _ in centre] == pytest.approx(list(np.degrees(demo["yaw"][:2]) % 360))
+    assert np.allclose([xy for _, xy in own], demo["xy"][:2]) and np.abs(demo["xy"][:2]).max() > 0
+    assert all(xy == (0.0, 0.0) for _, xy in centre)
