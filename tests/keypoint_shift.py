@@ -1,0 +1,86 @@
+"""How far a small shift of the object moves K(I_0): each of an object's first N demos rendered at its
+first frame twice, at the demo's own placement and at the same yaw with the object at the centre
+(as 05 places it; the demos' xy jitter is up to 1 cm), and the two keypoint vectors compared.
+
+    python tests/keypoint_shift.py --features features60 --demos demos60 --policy runs60_first0/inter_dvk-mlp_s0/policy.pt --objects "Mug D" --n 10
+
+Per demo: the xy shift (mm), how many of the m keypoints change patch, and the distance between the
+two K(I_0) in the policy's own standardised input units (its in_std: what its first layer sees),
+beside the distance from that demo's K(I_0) to the nearest *other* demo's (the training rows, from
+stage 02's keys). Where a 1 cm shift moves K(I_0) farther than the demos lie from one another, the
+keypoints do not tell a shifted placement from another demo's, and a policy fitted to the demos'
+K(I_0) treats it as a new state. Also per reference, the margin between its best and second-best
+patch similarity at the demos' first frames: a near-tie flips with any change of the image (the
+ViT's attention is global, so the object's shift changes every patch's feature a little).
+
+A diagnosis tool, not a test: the ViT, grid and dtype of stage 02, fp32 or bf16 as it recorded.
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import common as C  # noqa: E402
+
+
+def top2_margin(keys, references) -> np.ndarray:
+    """T x P x D keys, m x D references -> T x m: best minus second-best cosine similarity."""
+    sims = F.normalize(torch.as_tensor(keys).float().flatten(1, -2), dim=-1) @ F.normalize(torch.as_tensor(references).float(), dim=-1).T
+    top = sims.topk(2, dim=1).values                                     # T x 2 x m
+    return (top[:, 0] - top[:, 1]).numpy()
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--features", type=Path, required=True, help="stage 02's folder (keys; references.npz of stage 03)")
+    p.add_argument("--demos", type=Path, required=True, help="stage 01's folder (yaw, xy of each demo)")
+    p.add_argument("--policy", type=Path, required=True, help="a DVK policy.pt of 04 (its input standardisation)")
+    p.add_argument("--objects", nargs="+", required=True, help="training objects to shift")
+    p.add_argument("--n", type=int, default=10, help="first N demos of each object")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    model, meta = C.load_policy(args.policy, "04_train_bc.py")
+    if model.spec["encoder"] not in C.KEYPOINT_STATES:
+        raise C.DVKError(f"{args.policy} is a {model.spec['encoder']} policy: pass a DVK (keypoint) policy.pt")
+    refs = C.load_npz(args.features / "references.npz", "03_cluster_references.py", require=("reference_features",))["reference_features"]
+    m, patch = len(refs), 2 / int(meta["grid"])
+    std = model.in_std[:2 * m].numpy()                                   # 2m: the keypoints' part of the input
+    for name in args.objects:
+        folder = C.folder_name(name)
+        f = C.load_npz(args.features / f"{folder}.npz", "02_extract_features.py", require=("keys", "episode_starts"))
+        first = f["keys"][f["episode_starts"][:-1]]                       # E x P x D: every demo's frame 0
+        trained = C.keypoints_from_keys(first, refs).flatten(1).numpy()   # E x 2m
+        vit = C.ViTStateEncoder("dvk", str(f["backbone"]), refs, int(f["image_size"]), dtype=C.MATMUL_DTYPES[str(f["dtype"])])
+        demo = C.load_demos(args.demos, name)
+        env = C.make_env(name, int(meta["camera_image_size"]), render=True, camera=C.recorded_camera(meta))
+        rows = []
+        for e, (yaw, xy) in enumerate(zip(demo["yaw"][:args.n], demo["xy"])):
+            kp = []
+            for place in (tuple(xy), (0.0, 0.0)):
+                env.set_next_placement(float(yaw), place)
+                kp.append(vit(C.image_from_obs(env.reset())[None])[0].numpy()[0])   # 2m
+            own, centre = kp
+            others = np.delete(trained, e, 0)
+            rows.append((1000 * np.linalg.norm(xy), int((np.abs(own - centre).reshape(m, 2).max(1) > 1e-6).sum()),
+                         np.linalg.norm((own - centre) / std), np.linalg.norm((others - own) / std, axis=1).min(),
+                         np.abs(own - trained[e]).max() / patch))
+        env.close()
+        margin = top2_margin(first, refs)                                 # E x m
+        print(f"{name}: K(I_0) at the demo's own xy -> at the centre (same yaw), first {len(rows)} demos")
+        for r in rows:
+            print(f"   shift {r[0]:4.1f} mm: {r[1]:2d} of {m} keypoints change patch; standardised distance {r[2]:5.1f} "
+                  f"(to the nearest other demo: {r[3]:5.1f}); live vs stage 02 at its own xy: {r[4]:.2f} patch")
+        a = np.array(rows)
+        print(f"   median: {np.median(a[:, 1]):.0f} keypoints move, distance {np.median(a[:, 2]):.1f} against "
+              f"{np.median(a[:, 3]):.1f} to the nearest other demo; the shifted K(I_0) is farther from its own demo than "
+              f"that demo's nearest neighbour in {int((a[:, 2] > a[:, 3]).sum())} of {len(a)}")
+        print(f"   references whose best patch leads the second by < 0.01 cosine at a demo's first frame: median "
+              f"{np.median((margin < 0.01).sum(1)):.0f} of {m} (< 0.02: {np.median((margin < 0.02).sum(1)):.0f})")
+
+
+if __name__ == "__main__":
+    C.run_main(main)
