@@ -457,3 +457,18 @@ def test_diagnosis_placements_at_the_demos_and_at_the_centre(tiny_demos):
     assert [y for y, _ in own] == [y for y, _ in centre] == pytest.approx(list(np.degrees(demo["yaw"][:2]) % 360))
     assert np.allclose([xy for _, xy in own], demo["xy"][:2]) and np.abs(demo["xy"][:2]).max() > 0
     assert all(xy == (0.0, 0.0) for _, xy in centre)
+
+
+def test_top2_margin_is_the_lead_of_the_best_patch():
+    """tests/keypoint_shift.top2_margin: per frame and reference, the best patch's cosine similarity
+    minus the second best's; planted on one-hot keys where the answer is known."""
+    tool = diagnosis_tool("keypoint_shift")
+    refs = np.eye(3, 8, dtype=np.float32)                                         # m = 3 references, D = 8
+    keys = np.zeros((2, 4, 8), np.float32)                                        # T = 2 frames of P = 4 patches
+    keys[:, :, 7] = 1.0                                                           # a component no reference has
+    keys[0, 0, 0], keys[0, 1, 0] = 3.0, 1.0                                       # ref 0: cos 0.949 and 0.707
+    keys[1, 2, 1] = keys[1, 3, 1] = 2.0                                           # ref 1 on frame 1: a tie
+    m = tool.top2_margin(keys, refs)
+    assert m.shape == (2, 3)
+    assert m[0, 0] == pytest.approx(3 / math.sqrt(10) - 1 / math.sqrt(2), abs=1e-6)
+    assert m[1, 1] == pytest.approx(0.0, abs=1e-7) and m[0, 2] == pytest.approx(0.0, abs=1e-7)
