@@ -13,9 +13,15 @@ K(I_0) treats it as a new state. Also per reference, the margin between its best
 patch similarity at the demos' first frames: a near-tie flips with any change of the image (the
 ViT's attention is global, so the object's shift changes every patch's feature a little).
 
+--soft T does the same for a soft keypoint instead of the paper's argmax: the similarity-weighted mean
+patch position, softmax(similarity / T) over the patches (soft_keypoints), standardised by its own
+spread over the demos' first frames: would a keypoint that moves continuously with the object
+keep a shifted placement nearer its own demo?
+
 A diagnosis tool, not a test: the ViT, grid and dtype of stage 02, fp32 or bf16 as it recorded.
 """
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -27,11 +33,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import common as C  # noqa: E402
 
 
+def vit_keys(vit, images):
+    """Stage 02's 'key' features of B rendered frames (B x P x D), as the live encoder computes them."""
+    return C.extract_features(vit.model, images, vit.image_size, batch_size=len(images), dtype=vit.dtype,
+                              show_progress=False, pooled=False)[0]
+
+
 def top2_margin(keys, references) -> np.ndarray:
     """T x P x D keys, m x D references -> T x m: best minus second-best cosine similarity."""
     sims = F.normalize(torch.as_tensor(keys).float().flatten(1, -2), dim=-1) @ F.normalize(torch.as_tensor(references).float(), dim=-1).T
     top = sims.topk(2, dim=1).values                                     # T x 2 x m
     return (top[:, 0] - top[:, 1]).numpy()
+
+
+def soft_keypoints(keys, references, temperature: float) -> np.ndarray:
+    """T x P x D keys, m x D references -> T x 2m: per reference the mean patch position (x, y in
+    [-1, 1], common.patch_coords) under softmax(cosine similarity / temperature) over the patches."""
+    keys = torch.as_tensor(keys).float().flatten(1, -2)                   # T x P x D
+    sims = F.normalize(keys, dim=-1) @ F.normalize(torch.as_tensor(references).float(), dim=-1).T   # T x P x m
+    w = torch.softmax(sims / temperature, dim=1)                           # T x P x m
+    xy = C.patch_coords(torch.arange(keys.shape[1]), math.isqrt(keys.shape[1])).float()    # P x 2
+    return torch.einsum("tpm,pc->tmc", w, xy).flatten(1).numpy()
 
 
 def main():
@@ -41,6 +63,7 @@ def main():
     p.add_argument("--policy", type=Path, required=True, help="a DVK policy.pt of 04 (its input standardisation)")
     p.add_argument("--objects", nargs="+", required=True, help="training objects to shift")
     p.add_argument("--n", type=int, default=10, help="first N demos of each object")
+    p.add_argument("--soft", type=float, help="a soft keypoint at this softmax temperature (cosine units) instead of the argmax")
     args = p.parse_args()
     torch.set_num_threads(1)
     model, meta = C.load_policy(args.policy, "04_train_bc.py")
@@ -53,7 +76,10 @@ def main():
         folder = C.folder_name(name)
         f = C.load_npz(args.features / f"{folder}.npz", "02_extract_features.py", require=("keys", "episode_starts"))
         first = f["keys"][f["episode_starts"][:-1]]                       # E x P x D: every demo's frame 0
-        trained = C.keypoints_from_keys(first, refs).flatten(1).numpy()   # E x 2m
+        trained = (soft_keypoints(first, refs, args.soft) if args.soft else
+                   C.keypoints_from_keys(first, refs).flatten(1).numpy())  # E x 2m
+        if args.soft:                                                      # its own spread: no policy was trained on it
+            std = trained.std(0) + 1e-6
         vit = C.ViTStateEncoder("dvk", str(f["backbone"]), refs, int(f["image_size"]), dtype=C.MATMUL_DTYPES[str(f["dtype"])])
         demo = C.load_demos(args.demos, name)
         env = C.make_env(name, int(meta["camera_image_size"]), render=True, camera=C.recorded_camera(meta))
@@ -62,15 +88,18 @@ def main():
             kp = []
             for place in (tuple(xy), (0.0, 0.0)):
                 env.set_next_placement(float(yaw), place)
-                kp.append(vit(C.image_from_obs(env.reset())[None])[0].numpy()[0])   # 2m
+                image = C.image_from_obs(env.reset())[None]
+                kp.append(soft_keypoints(vit_keys(vit, image), refs, args.soft)[0] if args.soft
+                          else vit(image)[0].numpy()[0])                  # 2m
             own, centre = kp
             others = np.delete(trained, e, 0)
-            rows.append((1000 * np.linalg.norm(xy), int((np.abs(own - centre).reshape(m, 2).max(1) > 1e-6).sum()),
+            rows.append((1000 * np.linalg.norm(xy), int((np.abs(own - centre).reshape(m, 2).max(1) > (0.5 if args.soft else 1e-6) * patch).sum()),
                          np.linalg.norm((own - centre) / std), np.linalg.norm((others - own) / std, axis=1).min(),
                          np.abs(own - trained[e]).max() / patch))
         env.close()
         margin = top2_margin(first, refs)                                 # E x m
-        print(f"{name}: K(I_0) at the demo's own xy -> at the centre (same yaw), first {len(rows)} demos")
+        print(f"{name}: K(I_0) at the demo's own xy -> at the centre (same yaw), first {len(rows)} demos"
+              + (f"; soft keypoints at T = {args.soft:g} ('change patch': move by more than half a patch)" if args.soft else ""))
         for r in rows:
             print(f"   shift {r[0]:4.1f} mm: {r[1]:2d} of {m} keypoints change patch; standardised distance {r[2]:5.1f} "
                   f"(to the nearest other demo: {r[3]:5.1f}); live vs stage 02 at its own xy: {r[4]:.2f} patch")
