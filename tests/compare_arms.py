@@ -1,0 +1,57 @@
+"""Matched-seed gaps between runs of one method under different recipes (05's results JSONs): per arm,
+the lifts per seed and object, the total with its Wilson interval, and the gap to a base arm over
+the seeds both ran, with Newcombe's interval (a gap is a lead only where it excludes 0).
+
+    python tests/compare_arms.py results/comparison60_first0/inter_dvk-mlp.json results/comparison60_first0_wd0.1/inter_dvk-mlp.json
+
+05 --merge compares methods within one results folder; the arms of one method (04 flags) live in
+folders of their own, hence this tool. A diagnosis tool, not a test.
+"""
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import common as C  # noqa: E402
+
+
+def lifts(path: Path) -> dict:
+    """{seed: {object name: (lifts, rollouts)}} of a 05 results JSON."""
+    d = C.load_json(path, C.rerun_05(path))
+    out = {}
+    for e in d["objects"].values():
+        for s, rs in e["seeds"].items():
+            out.setdefault(int(s), {})[e["name"]] = (sum(bool(r["success"]) for r in rs), len(rs))
+    return out
+
+
+def total(counts: dict, seeds) -> tuple[int, int]:
+    return (sum(v[0] for s in seeds for v in counts[s].values()), sum(v[1] for s in seeds for v in counts[s].values()))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("base", type=Path, help="the base arm's results JSON")
+    p.add_argument("arms", type=Path, nargs="+", help="the other arms' results JSONs")
+    args = p.parse_args()
+    base = lifts(args.base)
+    for path in args.arms:
+        arm = lifts(path)
+        seeds = sorted(set(arm) & set(base))
+        if not seeds:
+            raise C.DVKError(f"{path} and {args.base} share no seed: roll out the same seeds (05 --seeds)")
+        (k, n), (kb, nb) = total(arm, seeds), total(base, seeds)
+        lo, hi = C.delta_interval(C.Rate(np.array([k / n]), k, n), C.Rate(np.array([kb / nb]), kb, nb))[1:]
+        per_seed = "; ".join(f"s{s}: " + ", ".join(str(arm[s][o][0]) for o in arm[s]) for s in seeds)
+        per_object = ", ".join(f"{o} {sum(arm[s][o][0] for s in seeds)} vs {sum(base[s][o][0] for s in seeds)}"
+                               for o in arm[seeds[0]])
+        print(f"{path}: {C.fmt_rate(k, n)} against {C.fmt_rate(kb, nb)} (seeds {', '.join(map(str, seeds))}): "
+              f"{100 * (k / n - kb / nb):+.1f} [{lo:+.1f}, {hi:+.1f}]\n    per seed ({', '.join(arm[seeds[0]])}): {per_seed}\n"
+              f"    per object, arm vs base: {per_object}")
+
+
+if __name__ == "__main__":
+    C.run_main(main)
