@@ -39,20 +39,23 @@ def vit_keys(vit, images):
                               show_progress=False, pooled=False)[0]
 
 
+def similarities(keys, references) -> torch.Tensor:
+    """T x P x D keys (or T x N x N x D), m x D references -> T x P x m cosine similarities."""
+    keys = torch.as_tensor(keys).float().flatten(1, -2)
+    return F.normalize(keys, dim=-1) @ F.normalize(torch.as_tensor(references).float(), dim=-1).T
+
+
 def top2_margin(keys, references) -> np.ndarray:
     """T x P x D keys, m x D references -> T x m: best minus second-best cosine similarity."""
-    sims = F.normalize(torch.as_tensor(keys).float().flatten(1, -2), dim=-1) @ F.normalize(torch.as_tensor(references).float(), dim=-1).T
-    top = sims.topk(2, dim=1).values                                     # T x 2 x m
+    top = similarities(keys, references).topk(2, dim=1).values           # T x 2 x m
     return (top[:, 0] - top[:, 1]).numpy()
 
 
 def soft_keypoints(keys, references, temperature: float) -> np.ndarray:
     """T x P x D keys, m x D references -> T x 2m: per reference the mean patch position (x, y in
     [-1, 1], common.patch_coords) under softmax(cosine similarity / temperature) over the patches."""
-    keys = torch.as_tensor(keys).float().flatten(1, -2)                   # T x P x D
-    sims = F.normalize(keys, dim=-1) @ F.normalize(torch.as_tensor(references).float(), dim=-1).T   # T x P x m
-    w = torch.softmax(sims / temperature, dim=1)                           # T x P x m
-    xy = C.patch_coords(torch.arange(keys.shape[1]), math.isqrt(keys.shape[1])).float()    # P x 2
+    w = torch.softmax(similarities(keys, references) / temperature, dim=1)    # T x P x m
+    xy = C.patch_coords(torch.arange(w.shape[1]), math.isqrt(w.shape[1])).float()          # P x 2
     return torch.einsum("tpm,pc->tmc", w, xy).flatten(1).numpy()
 
 
@@ -72,6 +75,7 @@ def main():
     refs = C.load_npz(args.features / "references.npz", "03_cluster_references.py", require=("reference_features",))["reference_features"]
     m, patch = len(refs), 2 / int(meta["grid"])
     std = model.in_std[:2 * m].numpy()                                   # 2m: the keypoints' part of the input
+    vits = {}                                                            # one ViT per stage-02 setting: loaded once
     for name in args.objects:
         folder = C.folder_name(name)
         f = C.load_npz(args.features / f"{folder}.npz", "02_extract_features.py", require=("keys", "episode_starts"))
@@ -80,7 +84,10 @@ def main():
                    C.keypoints_from_keys(first, refs).flatten(1).numpy())  # E x 2m
         if args.soft:                                                      # its own spread: no policy was trained on it
             std = trained.std(0) + 1e-6
-        vit = C.ViTStateEncoder("dvk", str(f["backbone"]), refs, int(f["image_size"]), dtype=C.MATMUL_DTYPES[str(f["dtype"])])
+        setting = (str(f["backbone"]), int(f["image_size"]), str(f["dtype"]))
+        if setting not in vits:
+            vits[setting] = C.ViTStateEncoder("dvk", setting[0], refs, setting[1], dtype=C.MATMUL_DTYPES[setting[2]])
+        vit = vits[setting]
         demo = C.load_demos(args.demos, name)
         env = C.make_env(name, int(meta["camera_image_size"]), render=True, camera=C.recorded_camera(meta))
         rows = []
