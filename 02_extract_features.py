@@ -10,6 +10,7 @@ vote of stage 03 thresholds with tau (Amir et al.; paper Sec. IV). Nothing is tr
     python 02_extract_features.py --objects "Mug D" --dtype fp32 --force
     python 02_extract_features.py --backbone dino_vits8 --weights dino_deitsmall8_pretrain.pth
     python 02_extract_features.py --preset paper --shard 1/3 --threads 1   # objects 1 and 4 of 6 (finished ones skipped)
+    python 02_extract_features.py --demos demos120 --out features120 --reuse features60  # new episodes only
 
 Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). Writes features/<folder>.npz:
     keys          float16 T x N x N x 384   last-block 'key' facet, heads concatenated
@@ -17,7 +18,8 @@ Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). W
     cls, gem      float16 T x 384           final [CLS] token, GeM-pooled patch tokens (the paper's
                                             Table III ablations feed these to the policy instead)
     backbone, grid (N), image_size (the ViT's input side), demo_image_size, frames (T of the demo),
-    episode_starts (copied from the demo), object, dtype
+    episode_starts (copied from the demo), object, dtype, image_hash (uint64 T: each frame's digest,
+    what --reuse matches)
 bf16 is the default on CPUs with AVX-512: its keys agree with fp32 at cosine >= 0.9998 (measured
 minimum; the tests require > 0.999) and it runs 2.5-2.8x faster (README, "Stage 02"). An AVX2-only
 CPU has no native bf16 and defaults to fp32 (common.NATIVE_BF16). The run ends with the measured frames/s.
@@ -25,6 +27,7 @@ CPU has no native bf16 and defaults to fp32 (common.NATIVE_BF16). The run ends w
 from __future__ import annotations
 
 import argparse
+import hashlib
 import time
 from pathlib import Path
 
@@ -54,6 +57,9 @@ def parse_args():
     p.add_argument("--threads", type=int, help="CPU threads for torch; default: torch's (all cores). Use fewer "
                    "when other jobs share the cores: a busy core stalls every parallel op")
     p.add_argument("--force", action="store_true", help="recompute objects whose features already exist")
+    p.add_argument("--reuse", type=Path, help="a previous 02 output folder: the leading episodes it holds with the same "
+                   "frames (01 --demos 120 repeats a 60-demo run's episodes by seed) are copied, not recomputed; checked "
+                   "by frame digest, or for files without one by re-running the ViT on each episode's first and last frame")
     C.add_shard_args(p, "objects")
     return p.parse_args()
 
@@ -88,6 +94,45 @@ def is_finished(path: Path, backbone: str, image_size: int, frames: int, camera:
     return False
 
 
+def image_hashes(images: np.ndarray) -> np.ndarray:
+    """T x H x W x 3 uint8 -> uint64 T: an 8-byte BLAKE2 digest of each frame (equal frames, equal digests)."""
+    return np.array([int.from_bytes(hashlib.blake2b(f.tobytes(), digest_size=8).digest(), "little") for f in images],
+                    np.uint64)
+
+
+def reusable_frames(prev_path: Path, images, starts, hashes, model, args, image_size, camera, dtype):
+    """(E, F, arrays): the E episodes (F frames) at the start of this demo that the previous features
+    file holds unchanged, and its keys, saliency, cls and gem of those F frames:
+    same backbone, input size, dtype and camera, then episode by episode the same length and the same
+    frames (digests; a file without them: the ViT's keys of the episode's first and last frame agree
+    with the stored ones at cosine > 0.999). Stops at the first episode that differs."""
+    if not prev_path.exists():
+        return 0, 0, {}
+    f = C.load_npz(prev_path, "02_extract_features.py", require=("keys", "saliency", "cls", "gem", "episode_starts"))
+    made = (str(f["backbone"]), int(f["image_size"]), str(f["dtype"]), C.recorded_camera(f))
+    if made != (args.backbone, image_size, args.dtype, camera):
+        print(f"--reuse: {prev_path} was made with {made}, not {(args.backbone, image_size, args.dtype, camera)}; "
+              f"nothing reused")
+        return 0, 0, {}
+    prev_starts = f["episode_starts"]
+    E = 0
+    while (E + 1 < min(len(starts), len(prev_starts)) and starts[E + 1] == prev_starts[E + 1]):
+        E += 1                                                  # leading episodes of the same lengths
+    if "image_hash" in f:
+        same = hashes[:starts[E]] == f["image_hash"][:starts[E]]                      # frames
+        E = next((e for e in range(E) if not same[starts[e]:starts[e + 1]].all()), E)
+    elif E:
+        ends = np.stack([starts[:E], starts[1:E + 1] - 1], 1).ravel()                 # 2E frames
+        fresh, *_ = C.extract_features(model, images[ends], image_size, batch_size=args.batch_size,
+                                       dtype=dtype, show_progress=False, pooled=True)
+        cos = torch.nn.functional.cosine_similarity(torch.from_numpy(fresh).float(),
+                                                    torch.from_numpy(f["keys"][ends]).float(), dim=-1)
+        agree = cos.flatten(1).min(1).values.view(E, 2).min(1).values > 0.999          # E
+        E = int(agree.numpy().argmin()) if not agree.all() else E
+    F = int(starts[E])
+    return E, F, {k: f[k][:F] for k in ("keys", "saliency", "cls", "gem")}
+
+
 def extract(model, info, images, image_size, batch_size, dtype, name, path):
     """keys T x N x N x 384, saliency T x N x N, cls and gem T x 384 (f16) of every frame; fails on NaN/inf."""
     keys, saliency, cls, gem = C.extract_features(model, images, image_size, batch_size=batch_size, dtype=dtype,
@@ -111,6 +156,8 @@ def main():
         torch.set_num_threads(args.threads)
     if args.batch_size < 1:
         raise C.DVKError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.reuse and not args.reuse.is_dir():
+        raise C.DVKError(f"--reuse {args.reuse} is not a folder; give a previous `02_extract_features.py --out` folder")
     demo_paths = [C.demo_path(args.demos, f) for f in folders]
     for name, path in zip(names, demo_paths):   # fail on a missing or broken demo before loading the ViT
         load_demo_images(path, name, args.preset)
@@ -132,21 +179,31 @@ def main():
             print(f"{path} exists, skipping {name!r} (pass --force to recompute)")
             continue
         t0, c0 = time.perf_counter(), time.process_time()
-        arrays = extract(model, info, images, image_size, args.batch_size, dtype, name, path)
+        hashes = image_hashes(images)                         # T
+        E, F, reused = (reusable_frames(args.reuse / f"{folder}.npz", images, copied["episode_starts"], hashes,
+                                        model, args, image_size, str(copied["camera"]), dtype)
+                        if args.reuse else (0, 0, {}))
+        arrays = extract(model, info, images[F:], image_size, args.batch_size, dtype, name, path)
+        if F:                                                 # the reused frames first, as in the demo
+            print(f"{C.display_name(folder)}: {E} of {len(copied['episode_starts']) - 1} episodes ({F} frames) "
+                  f"reused from {args.reuse / f'{folder}.npz'}, {len(images) - F} frames computed")
+            arrays = {k: np.concatenate([reused[k], a]) for k, a in arrays.items()}
+        elif args.reuse:
+            print(f"{C.display_name(folder)}: no episode of {args.reuse / f'{folder}.npz'} matches; all frames computed")
         seconds = time.perf_counter() - t0
         cpu_total += time.process_time() - c0
         C.save_npz_atomic(path, **arrays,                     # keys T x N x N x 384, saliency T x N x N, ...
                           backbone=np.str_(args.backbone), grid=np.int64(N), image_size=np.int64(image_size),
                           frames=np.int64(len(images)), object=np.str_(folder), dtype=np.str_(args.dtype),
-                          **copied)
-        done.append((name, len(images), seconds))
-        frames_total, seconds_total = frames_total + len(images), seconds_total + seconds
+                          image_hash=hashes, **copied)
+        done.append((name, len(images) - F, seconds))
+        frames_total, seconds_total = frames_total + len(images) - F, seconds_total + seconds
 
     # 4. the measured speed (CPU seconds too: wall-clock frames/s drop when other jobs share the cores)
     for name, T, s in done:
         print(f"{C.display_name(C.folder_name(name)):>12}: {T} frames -> {out}/{C.folder_name(name)}.npz "
               f"in {s:.1f} s ({T / s:.1f} frames/s)")
-    if done:
+    if frames_total:
         print(f"{frames_total} frames in {seconds_total:.1f} s: {frames_total / seconds_total:.1f} frames/s "
               f"({args.backbone}, {args.dtype}, batch {args.batch_size}, {image_size} px input, "
               f"{N} x {N} grid, {torch.get_num_threads()} thread(s); {1000 * cpu_total / frames_total:.0f} ms CPU "

@@ -3,6 +3,7 @@ well-formed features and references, the two figures, skipping, and one clear li
 for each bad input a user can cause."""
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,6 +60,57 @@ def test_existing_features_are_skipped_unless_forced(chain):
     r = run_script("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", feats)
     assert r.stdout.count("exists, skipping") == 2 and "--force" in r.stdout
     assert path.stat().st_mtime_ns == before
+
+
+def first_episode_demo(demo: dict, out: Path, flip=False) -> Path:
+    """The demo's first episode alone as a demo file in `out` (flip: its images mirrored)."""
+    T, E, s1 = len(demo["images"]), len(demo["episode_starts"]) - 1, int(demo["episode_starts"][1])
+    d = {k: (v[:s1] if v.ndim and len(v) == T else v[:1] if v.ndim and len(v) == E else v) for k, v in demo.items()}
+    d["episode_starts"] = np.array([0, s1])
+    if flip:
+        d["images"] = np.ascontiguousarray(d["images"][:, :, ::-1])
+    out.mkdir()
+    np.savez(out / f"{SCREWDRIVER}.npz", **d)
+    return out
+
+
+def test_reuse_copies_the_matching_episodes_and_computes_the_rest(tiny_demos, tmp_path):
+    """02 --reuse (a 120-demo run extends a 60-demo one by seed): the leading episodes a previous
+    features file holds with the same frames are copied, by digest or, for a file without digests,
+    checked by the ViT on their first and last frames; the rest is computed as without --reuse;
+    a previous file of other frames reuses nothing."""
+    demos, _ = tiny_demos
+    demo = C.load_npz(demos / f"{SCREWDRIVER}.npz", "01")
+    s1, E = int(demo["episode_starts"][1]), len(demo["episode_starts"]) - 1            # 65 frames, 2 episodes
+    args = ("--objects", "Screwdriver", "--image-size", 56, "--threads", 1)
+    run_script("02_extract_features.py", *args, "--demos", demos, "--out", tmp_path / "fresh")
+    fresh = C.load_npz(tmp_path / "fresh" / f"{SCREWDRIVER}.npz", "02")
+    for name, flip in (("prev", False), ("mirrored", True)):
+        run_script("02_extract_features.py", *args, "--demos", first_episode_demo(demo, tmp_path / f"{name}_demos", flip),
+                   "--out", tmp_path / name)
+        prev = C.load_npz(tmp_path / name / f"{SCREWDRIVER}.npz", "02")
+        assert np.array_equal(prev["image_hash"], fresh["image_hash"][:s1]) != flip
+        (tmp_path / f"{name}_nohash").mkdir()                   # as files written before image_hash existed
+        np.savez(tmp_path / f"{name}_nohash" / f"{SCREWDRIVER}.npz", **{k: v for k, v in prev.items() if k != "image_hash"})
+    for name in ("prev", "prev_nohash", "mirrored", "mirrored_nohash"):
+        r = run_script("02_extract_features.py", *args, "--demos", demos, "--out", tmp_path / f"from_{name}",
+                       "--reuse", tmp_path / name)
+        got = C.load_npz(tmp_path / f"from_{name}" / f"{SCREWDRIVER}.npz", "02")
+        assert np.array_equal(got["image_hash"], fresh["image_hash"]) and int(got["frames"]) == len(demo["images"])
+        for k in ("keys", "saliency", "cls", "gem"):
+            assert got[k].shape == fresh[k].shape
+        a, b = (torch.from_numpy(x["keys"]).float() for x in (got, fresh))                # T x 4 x 4 x 384
+        assert float(torch.nn.functional.cosine_similarity(a, b, dim=-1).min()) > 0.999
+        if name.startswith("prev"):
+            assert f"1 of {E} episodes ({s1} frames) reused" in r.stdout
+            assert f"{len(demo['images']) - s1} frames computed" in r.stdout
+            prev = C.load_npz(tmp_path / name / f"{SCREWDRIVER}.npz", "02")
+            assert np.array_equal(got["keys"][:s1], prev["keys"])                         # copied, not recomputed
+        else:
+            assert "no episode" in r.stdout and "all frames computed" in r.stdout
+    line = user_error("02_extract_features.py", *args, "--demos", demos, "--out", tmp_path / "x",
+                      "--reuse", tmp_path / "none")
+    assert "--reuse" in line and "is not a folder" in line
 
 
 def test_fp32_agrees_with_bf16(chain, short_demos, tmp_path):
