@@ -27,7 +27,8 @@ Writes demos/<folder>.npz:
     yaw, xy, grasp_point, grasp_level     per episode: placement and the expert's grasp
     grasp_kind    str     E               rim / handle / body (common.GRASP_KINDS)
     turn_deg      float   E               the turn the closed gripper gave the object first (0: none)
-    seed, image_size, camera, object, control_hz
+    steady_plan   bool    E               with --steady-plans: the episode is the plan swept for its yaw
+    seed, image_size, camera, object, control_hz; steady_plans (the sweep's yaws, with --steady-plans)
     source        str     E               "scripted" or "teleop" per episode (absent: all scripted)
 and demos/<folder>_contact.png, a contact sheet of demo frames. Until an object is finished, its
 episodes so far are in demos/<folder>.episodes/ (an interrupted run continues from them and writes
@@ -65,6 +66,10 @@ def parse_args():
                    "expert's clean action")
     p.add_argument("--no-expert-noise", action="store_true", help="the expert's grasp point and approach "
                    "height without jitter (default: jittered by +-2 mm and a few cm of hover)")
+    p.add_argument("--steady-plans", type=int, nargs="?", const=C.STEADY_YAWS, default=0, metavar="YAWS",
+                   help="one plan per state: sweep the expert's plans over YAWS even yaws (default "
+                   f"{C.STEADY_YAWS}) first and try, per episode, the swept choice that changes plan least from yaw to "
+                   "yaw (without: the rehearsal's first plan that lifts, which jumps between plans)")
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
     p.add_argument("--results", type=Path, help="where --ceiling writes its JSON; default results/ (tiny: results/tiny/)")
@@ -81,19 +86,27 @@ def parse_args():
 
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,
-                   noise: bool = True, parts: Path | None = None, budget=None, camera: str = C.DEFAULT_CAMERA):
+                   noise: bool = True, parts: Path | None = None, budget=None, camera: str = C.DEFAULT_CAMERA,
+                   steady: int = 0):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz.
     Each attempt is rehearsed with the camera off (the expert tries its ranked pinches until one
     lifts); only the pinch that lifted is replayed with the camera on and recorded. MuJoCo is
     deterministic, so the replay must repeat the rehearsal's actions exactly (checked).
     Every finished episode is kept in `parts` with the rng's state after it, so an interrupted
     collection continues where it stopped and writes the same file as an uninterrupted one.
+    With `steady` (--steady-plans) the expert first sweeps its plans over that many yaws and then tries,
+    per episode, the plan that changes least from yaw to yaw (common.ScriptedExpert.steady_plans).
     Returns (None, None) when `budget` (--stop-after) ends the run first."""
     rng = np.random.default_rng(seed)
     env = C.make_env(name, image_size=image_size, render=True, seed=seed, camera=camera)
     expert = C.ScriptedExpert(env, rng, noise=noise, tries=3)
-    env.action_noise = dart                                      # DART: the executed actions are perturbed
     ident = dict(seed=seed, image_size=image_size, dart=dart, noise=noise, camera=camera)
+    if steady:                                                   # before DART: the sweep is noise-free
+        ident["steady"] = steady
+        _, changes_before, changes = expert.steady_plans(steady, bar_desc=f"{C.display_name(env.geometry.folder)} plan sweep")
+        print(f"{C.display_name(env.geometry.folder)}: over {steady} yaws the rehearsal's first plan that lifts "
+              f"changes {changes_before} times, the steady choice {changes} times", flush=True)
+    env.action_noise = dart                                      # DART: the executed actions are perturbed
     eps, state = C.load_episodes(parts, ident)                   # an interrupted run's episodes, in order
     attempts, t0, replay_s = 0, time.time(), 0.0
     if state:
@@ -124,7 +137,8 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
                              "differs from its rehearsal; the simulation is not deterministic here")
         eps.append(dict(images=np.stack(ep_img).astype(np.uint8), proprio=np.stack(ep_pro), actions=np.stack(ep_act),
                         object_pose=np.stack(ep_pose), yaw=yaw, xy=xy, grasp_point=plan.grasp.point,
-                        grasp_level=plan.grasp.level, grasp_kind=plan.grasp.kind, turn_deg=np.degrees(plan.turn)))
+                        grasp_level=plan.grasp.level, grasp_kind=plan.grasp.kind, turn_deg=np.degrees(plan.turn),
+                        steady_plan=plan.steady))
         C.save_episode(parts, len(eps) - 1, eps[-1], dict(ident=ident, rng=rng.bit_generator.state,
                                                          attempts=attempts, replay_s=replay_s))
         bar.update(1)
@@ -138,6 +152,9 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     episodes = {k: [e[k] for e in eps] for k in C.EPISODE_FIELDS}
     kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
     kinds["turned first"] = int(np.count_nonzero(episodes["turn_deg"]))
+    steady_plan = np.array([bool(e.get("steady_plan", False)) for e in eps])
+    if steady:
+        kinds["steady plan"] = int(steady_plan.sum())           # the rest: it failed there, the rehearsal's order lifted
     frames = sum(len(e["actions"]) for e in eps)
     stats = dict(attempts=attempts, successes=len(eps), frames=frames, seconds=seconds,
                  render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds,
@@ -152,6 +169,8 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_), turn_deg=np.asarray(episodes["turn_deg"]),
         source=np.full(len(eps), "scripted"), seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
         control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec(camera))))
+    if steady:                                                   # only then: the default layout stays as it was
+        arrays.update(steady_plans=np.int64(steady), steady_plan=steady_plan)
     return arrays, stats
 
 
@@ -272,7 +291,7 @@ def main():
         with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
             arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
                                            args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise, parts, budget,
-                                           args.camera)
+                                           args.camera, args.steady_plans)
         if arrays is None:
             print(f"{C.display_name(folder)}: {C.STOPPED} (episodes so far in {parts})")
             break

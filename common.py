@@ -1277,6 +1277,7 @@ GRIP_LEVELS = (0.0, -1.0)
 LIFT_GOAL_M = 0.25               # lift the hand this far: a pinched rim lets the object hang tilted
 TURNS = tuple(math.radians(a) for a in (60, -60))   # tried when no pinch lifts the object as it lies
 TURN_TRIES = 3                   # pinches tried after each turn
+STEADY_YAWS = 72                 # 01 --steady-plans: yaws (5 deg apart) of the sweep its choice of plan comes from
 GRASP_KINDS = ("rim", "handle", "body")   # a finger inside a cavity / a part away from the mass / the rest
 
 
@@ -1411,6 +1412,53 @@ class Plan:
     hover: float            # height above the grasp point the descent funnel starts from (m)
     turn: float = 0.0       # rad: first turn the object this much (about z) with the closed gripper
     grasp: Grasp | None = None
+    steady: bool = False    # the plan steady_plans() fixed for this yaw (not the rehearsal's order)
+
+
+def plan_menu(pinches: int = 3, turn_pinches: int = 1) -> list[tuple[str, int, float]]:
+    """The plans a sweep of the expert tries, in its rehearsal's order: (label, candidate index,
+    turn in rad): the ranked pinches as the object lies, then each of TURNS with its best pinches."""
+    menu = [(f"pinch {k}", k, 0.0) for k in range(pinches)]
+    for a in TURNS:
+        menu += [(f"turn {math.degrees(a):+.0f}, pinch {k}", k, a) for k in range(turn_pinches)]
+    return menu
+
+
+def plan_switches(choice: np.ndarray) -> int:
+    """Changes of plan around the circle of yaws, over those where some plan lifts (choice >= 0)."""
+    c = np.asarray(choice)[np.asarray(choice) >= 0]
+    return int((c != np.roll(c, 1)).sum()) if len(c) > 1 else 0
+
+
+def fewest_switches(lifts: np.ndarray) -> tuple[np.ndarray, int]:
+    """lifts: Y x P booleans (yaw i of an even circle, plan p). A plan per yaw among those that lift
+    there (-1 where none does), changing plan as rarely as possible around the circle, and among as
+    few changes the earlier plans (a dynamic programme over the yaws). Returns (choice Y, changes).
+    One target per state: the rehearsal's first-that-lifts jumps between plans from yaw to yaw."""
+    Y, P = lifts.shape
+    ok = [i for i in range(Y) if lifts[i].any()]
+    if not ok:
+        return np.full(Y, -1), 0
+    best, best_cost = None, math.inf
+    rank = np.arange(P) / (Y * P + 1.0)                 # the tie-break: these sum to < 1 change
+    for first in np.flatnonzero(lifts[ok[0]]):          # fix the first yaw's plan, close the circle on it
+        cost = np.where(np.arange(P) == first, rank, math.inf)
+        back = []
+        for i in ok[1:]:
+            move = cost.min() + 1.0
+            back.append(np.where(cost <= move, np.arange(P), int(cost.argmin())))
+            cost = np.where(lifts[i], np.minimum(cost, move) + rank, math.inf)
+        end = cost + (np.arange(P) != first)
+        p = int(end.argmin())
+        if end[p] < best_cost:
+            path = [p]
+            for prev in reversed(back):
+                p = int(prev[p])
+                path.append(p)
+            best, best_cost = path[::-1], float(end.min())
+    choice = np.full(Y, -1)
+    choice[ok] = best
+    return choice, int(math.floor(best_cost))
 
 
 class ScriptedExpert:
@@ -1431,6 +1479,7 @@ class ScriptedExpert:
         self.res = max(VOXEL_M, float(env.geometry.volumes.sum() / MAX_VOXELS) ** (1 / 3))
         self.solid = voxelize(env.geometry, self.res)
         self._cache = {}
+        self.steady = None           # steady_plans(): (menu, choice per yaw of an even circle)
         if not any(self.candidates(y) for y in np.arange(8) * math.pi / 4):
             raise DVKError(no_pinch_reason(env.geometry))
 
@@ -1456,6 +1505,11 @@ class ScriptedExpert:
         # the ranked pinches at this yaw; then, if none lifted, turn the object first (TURNS, the
         # direction with more pinches at the turned yaw first) and take the best pinches after it
         def plans():                                # lazily: the turned yaws are searched only if needed
+            if self.steady is not None:             # steady_plans(): the plan of the nearest swept yaw first
+                menu, choice = self.steady
+                c = choice[round(math.degrees(yaw % (2 * math.pi)) * len(choice) / 360.0) % len(choice)]
+                if c >= 0:
+                    yield Plan(menu[c][1], jitter, hover, turn=menu[c][2], steady=True)
             yield from (Plan(k, jitter, hover) for k in range(min(self.tries, len(grasps))))
             levels = (-1.0,)                        # the gripper opens fully after a turn
             for a in sorted(TURNS, key=lambda a: -len(self.candidates(yaw + a, levels))):
@@ -1476,6 +1530,39 @@ class ScriptedExpert:
                     rehearsal[:] = trace
                 return plan, on_camera
         return None, False
+
+    def sweep_plans(self, yaws_deg, menu, xy=(0.0, 0.0), bar_desc: str | None = None) -> np.ndarray:
+        """Y x P: does menu plan p (no noise) lift the object placed at yaw i and xy? Camera off."""
+        lifts = np.zeros((len(yaws_deg), len(menu)), bool)
+        set_camera(self.env, False)
+        try:
+            for i, y in enumerate(progress(yaws_deg, desc=bar_desc, disable=bar_desc is None)):
+                yaw = math.radians(y)
+                for p, (_, k, turn) in enumerate(menu):
+                    if k >= len(self.candidates(yaw + turn, (-1.0,) if turn else GRIP_LEVELS)):
+                        continue                      # no such pinch at this yaw
+                    self.env.set_next_placement(yaw, xy)
+                    lifts[i, p] = self.run(self.env.reset(), Plan(k, np.zeros(3), 0.10, turn=turn))
+        finally:
+            set_camera(self.env, True)
+        return lifts
+
+    def steady_plans(self, n_yaws: int = STEADY_YAWS, bar_desc: str | None = None) -> tuple[np.ndarray, int, int]:
+        """One plan per state: sweep plan_menu() over n_yaws even yaws (object at the centre) and
+        fix, per yaw, the plan of fewest_switches(); plan() then tries the nearest swept yaw's plan
+        first (the rehearsal's order after it, where that fails at a jittered placement). Pinch 0
+        alone is swept first: where it lifts at every yaw, nothing changes and nothing else is
+        swept. Returns (lifts Y x P, the rehearsal order's changes, the steady choice's changes)."""
+        menu, yaws = plan_menu(self.tries), np.arange(n_yaws) * 360.0 / n_yaws
+        first = self.sweep_plans(yaws, menu[:1], bar_desc=bar_desc)
+        if first.all():
+            lifts = np.pad(first, ((0, 0), (0, len(menu) - 1)))
+        else:
+            lifts = self.sweep_plans(yaws, menu, bar_desc=bar_desc)
+        choice, changes = fewest_switches(lifts)
+        self.steady = (menu, choice)
+        rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
+        return lifts, plan_switches(rehearsal), changes
 
     def run(self, obs: dict, plan: Plan, live=None) -> bool:
         """One episode from a freshly reset env; stops early once the lift has visibly failed."""

@@ -50,6 +50,24 @@ def test_tiny_collection_writes_well_formed_npz(tiny_demos):
     assert not list(out.glob("*.tmp*")), "temporary files left behind"
 
 
+def test_steady_plans_record_the_swept_choice(tmp_path):
+    """--steady-plans 4 on the screwdriver: the sweep's line reports the rehearsal's first plan that
+    lifts changing 4 times over the 4 yaws and the steady choice 0 times (one turn lifts at all four,
+    tests/test_expert.py); the first demo is that turn (a demo where it fails at the jittered
+    placement falls back to the rehearsal's order, and says so), and every demo lifts."""
+    result = run_script("01_collect_demos.py", "--preset", "tiny", "--objects", "Screwdriver", "--demos", "2",
+                        "--image-size", "32", "--steady-plans", "4", "--out", tmp_path)
+    assert "over 4 yaws the rehearsal's first plan that lifts changes 4 times, the steady choice 0 times" in result.stdout
+    demo = C.load_npz(tmp_path / f"{C.folder_name('Screwdriver')}.npz", "01_collect_demos.py")
+    assert int(demo["steady_plans"]) == 4
+    used = demo["steady_plan"]
+    assert used[0] and np.allclose(demo["turn_deg"][used], 60.0)
+    assert f"steady plan {int(used.sum())}" in result.stdout
+    starts, pose = demo["episode_starts"], demo["object_pose"]
+    for e in range(len(starts) - 1):
+        assert pose[starts[e + 1] - 1, 2] - pose[starts[e], 2] > C.LIFT_SUCCESS_M - 0.02
+
+
 def test_existing_output_is_skipped_unless_forced(tiny_demos):
     out, _ = tiny_demos
     result = run_script("01_collect_demos.py", "--preset", "tiny", "--out", out)

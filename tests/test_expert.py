@@ -1,6 +1,7 @@
 """The scripted expert (stage 01) plans from the collision geometry alone: it lifts every training
 mug where its handle lies along the closing axis (a rim pinch), a folder no table ever named, the
-screwdriver lying along the closing axis (turned first), and says in one line why it cannot grasp
+screwdriver lying along the closing axis (turned first), keeps one plan over the yaws where its
+rehearsal jumps between plans (--steady-plans), and says in one line why it cannot grasp
 an object that offers no pinch. Real physics, real geometry."""
 import math
 
@@ -48,6 +49,24 @@ def test_screwdriver_along_the_closing_axis_is_turned_then_lifted():
     plan, _ = expert.plan(math.radians(90.0), rehearsal=steps)
     assert plan is not None and plan.turn != 0.0
     assert len(steps) < C.HORIZON
+    env.close()
+
+
+def test_steady_plans_keep_one_plan_where_the_rehearsal_jumps():
+    """01 --steady-plans on the screwdriver at 4 yaws (0, 90, 180, 270): the rehearsal's first plan
+    that lifts jumps between pinch 0 (0, 180) and a turn (90, 270, no pinch there); one turn lifts
+    at all four, so the steady choice is that turn everywhere, and plan() then tries it first (and
+    it lifts) where the rehearsal alone pinches without turning."""
+    env, expert = make_expert("Screwdriver", tries=3)
+    plan, _ = expert.plan(0.0)
+    assert plan is not None and plan.turn == 0.0
+    lifts, changes_before, changes = expert.steady_plans(4)
+    menu, choice = expert.steady
+    assert lifts.shape == (4, len(menu)) and list(lifts[:, 0]) == [True, False, True, False]
+    assert changes_before == 4 and changes == 0
+    assert len(set(choice)) == 1 and menu[choice[0]][2] != 0.0 and lifts[:, choice[0]].all()
+    plan, _ = expert.plan(0.0)
+    assert plan is not None and plan.turn == menu[choice[0]][2]
     env.close()
 
 
@@ -106,3 +125,20 @@ def test_the_rule_changes_side_only_twice_per_turn():
     assert len(flips) == 2
     steps = np.linalg.norm(points - np.roll(points, 1, axis=0), axis=1)
     assert np.all(np.delete(steps, flips) < 0.008)
+
+
+def test_the_fewest_switches_choice_of_plan():
+    """01 --steady-plans (common.fewest_switches): on a planted lift map (yaw x plan) the choice
+    changes plan as rarely as the map allows around the circle, only ever picks a plan that lifts
+    there, prefers the earlier plan among as few changes, and skips yaws where nothing lifts."""
+    fewest_switches, switches = C.fewest_switches, C.plan_switches
+    lifts = np.array([[1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 1, 1], [1, 0, 1], [0, 0, 0], [1, 0, 0]], bool)
+    choice, n = fewest_switches(lifts)
+    assert n == 2 == switches(choice)                           # plan 0 -> 1 -> 0: two switches is the least
+    assert choice[5] == -1 and all(lifts[i, c] for i, c in enumerate(choice) if c >= 0)
+    rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
+    assert switches(rehearsal) >= n
+    # one plan lifts everywhere: no switch; where two do, the earlier one
+    choice, n = fewest_switches(np.array([[1, 0, 1], [1, 1, 1], [0, 1, 1], [1, 0, 1]], bool))
+    assert list(choice) == [2, 2, 2, 2] and n == 0
+    assert list(fewest_switches(np.ones((5, 3), bool))[0]) == [0] * 5
