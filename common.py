@@ -1555,10 +1555,8 @@ class ScriptedExpert:
         swept. Returns (lifts Y x P, the rehearsal order's changes, the steady choice's changes)."""
         menu, yaws = plan_menu(self.tries), np.arange(n_yaws) * 360.0 / n_yaws
         first = self.sweep_plans(yaws, menu[:1], bar_desc=bar_desc)
-        if first.all():
-            lifts = np.pad(first, ((0, 0), (0, len(menu) - 1)))
-        else:
-            lifts = self.sweep_plans(yaws, menu, bar_desc=bar_desc)
+        rest = np.zeros((n_yaws, len(menu) - 1), bool) if first.all() else self.sweep_plans(yaws, menu[1:], bar_desc=bar_desc)
+        lifts = np.concatenate([first, rest], axis=1)
         choice, changes = fewest_switches(lifts)
         self.steady = (menu, choice)
         rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
