@@ -23,13 +23,13 @@ def lifts(path: Path) -> dict:
     d = C.load_json(path, C.rerun_05(path))
     out = {}
     for e in d["objects"].values():
-        for s, rs in e["seeds"].items():
+        for s, rs in e.get("seeds", {}).items():              # an object no seed rolled out has none
             out.setdefault(int(s), {})[e["name"]] = (sum(bool(r["success"]) for r in rs), len(rs))
     return out
 
 
-def total(counts: dict, seeds) -> tuple[int, int]:
-    return (sum(v[0] for s in seeds for v in counts[s].values()), sum(v[1] for s in seeds for v in counts[s].values()))
+def total(counts: dict, seeds, objects) -> tuple[int, int]:
+    return (sum(counts[s][o][0] for s in seeds for o in objects), sum(counts[s][o][1] for s in seeds for o in objects))
 
 
 def main():
@@ -43,11 +43,15 @@ def main():
         seeds = sorted(set(arm) & set(base))
         if not seeds:
             raise C.DVKError(f"{path} and {args.base} share no seed: roll out the same seeds (05 --seeds)")
-        (k, n), (kb, nb) = total(arm, seeds), total(base, seeds)
+        objects = list(arm[seeds[0]])                     # matched: the base over the arm's objects only
+        missing = [o for o in objects if any(o not in base[s] for s in seeds)]
+        if missing:
+            raise C.DVKError(f"{args.base} lacks {', '.join(missing)} for seeds {seeds}: roll them out in the base too")
+        (k, n), (kb, nb) = total(arm, seeds, objects), total(base, seeds, objects)
         lo, hi = C.delta_interval(C.Rate(np.array([k / n]), k, n), C.Rate(np.array([kb / nb]), kb, nb))[1:]
         per_seed = "; ".join(f"s{s}: " + ", ".join(str(arm[s][o][0]) for o in arm[s]) for s in seeds)
         per_object = ", ".join(f"{o} {sum(arm[s][o][0] for s in seeds)} vs {sum(base[s][o][0] for s in seeds)}"
-                               for o in arm[seeds[0]])
+                               for o in objects)
         print(f"{path}: {C.fmt_rate(k, n)} against {C.fmt_rate(kb, nb)} (seeds {', '.join(map(str, seeds))}): "
               f"{100 * (k / n - kb / nb):+.1f} [{lo:+.1f}, {hi:+.1f}]\n    per seed ({', '.join(arm[seeds[0]])}): {per_seed}\n"
               f"    per object, arm vs base: {per_object}")

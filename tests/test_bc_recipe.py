@@ -476,17 +476,21 @@ def test_top2_margin_is_the_lead_of_the_best_patch():
 
 def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     """tests/compare_arms.py: lifts per seed and object from 05's JSON; the gap to the base arm is taken
-    over the seeds both ran only (planted: the base's extra seed 2 is left out) with Newcombe's interval."""
+    over the seeds and objects both ran only (planted: the base's extra seed 2, its extra object and an
+    object it never rolled out are left out) with Newcombe's interval."""
     tool = diagnosis_tool("compare_arms")
 
-    def results(path, seeds):                                        # {seed: lifts of 10} for one object
+    def results(path, seeds, extra=False):                           # {seed: lifts of 10} for one object
         objects = {"inter/Mug": {"name": "Mug D", "seeds": {str(s): [{"success": i < k} for i in range(10)]
                                                             for s, k in seeds.items()}}}
+        if extra:                                                    # a base run with the test objects too
+            objects["inter/Hammer"] = {"name": "Hammer", "seeds": {str(s): [{"success": True}] * 20 for s in seeds}}
+            objects["inter/Bell"] = {"name": "Bell"}                 # listed, never rolled out
         path.write_text(json.dumps({"objects": objects}))
         return path
 
-    base, arm = results(tmp_path / "base.json", {0: 2, 1: 4, 2: 10}), results(tmp_path / "arm.json", {0: 6, 1: 8})
+    base, arm = results(tmp_path / "base.json", {0: 2, 1: 4, 2: 10}, extra=True), results(tmp_path / "arm.json", {0: 6, 1: 8})
     assert tool.lifts(arm) == {0: {"Mug D": (6, 10)}, 1: {"Mug D": (8, 10)}}
-    assert tool.total(tool.lifts(base), [0, 1]) == (6, 20)
+    assert tool.total(tool.lifts(base), [0, 1], ["Mug D"]) == (6, 20)
     out = run("tests/compare_arms.py", base, arm).stdout
     assert "14/20 = 70%" in out and "6/20 = 30%" in out and "+40.0 [+9.0, +61.9]" in out, out
