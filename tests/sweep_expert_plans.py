@@ -83,27 +83,28 @@ def main():
         t0, stem = time.time(), args.out / folder
         if args.replot:
             if not stem.with_suffix(".json").exists():
-                sys.exit(f"error: {stem}.json does not exist; run this tool without --replot first")
+                raise C.DVKError(f"{stem}.json does not exist; run this tool without --replot first")
             saved = C.load_json(stem.with_suffix(".json"), "python tests/sweep_expert_plans.py")
             yaws_deg, args.xy, lifts = np.array(saved["yaws_deg"]), saved["xy"], np.array(saved["lifts"], bool)
             plans = [(q, None, None) for q in saved["plans"]]
-            t0 -= saved["seconds"]                       # report the sweep's time, not the replot's
+            seconds = saved["seconds"]                   # the sweep's time, not the replot's
         else:
             lifts = sweep(name, yaws_deg, plans, tuple(args.xy), args.seed)
+            seconds = round(time.time() - t0, 1)
         rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
         steady, n_steady = C.fewest_switches(lifts)
         C.save_json_atomic(stem.with_suffix(".json"), dict(
             name=C.display_name(folder), yaws_deg=yaws_deg.tolist(), xy=list(args.xy), plans=[q[0] for q in plans],
             lifts=lifts.astype(int).tolist(), rehearsal_choice=rehearsal.tolist(), rehearsal_switches=C.plan_switches(rehearsal),
-            steady_choice=steady.tolist(), steady_switches=n_steady, seconds=round(time.time() - t0, 1)))
+            steady_choice=steady.tolist(), steady_switches=n_steady, seconds=seconds))
         draw(stem.with_suffix(".png"), f"{C.display_name(folder)}: which plan lifts (green), xy {tuple(args.xy)}",
              yaws_deg, plans, lifts, rehearsal, steady)
         none = [float(y) for y, r in zip(yaws_deg, lifts) if not r.any()]
         per_plan = ", ".join(f"{q[0]} {int(c)}" for q, c in zip(plans, lifts.sum(0)))
         print(f"{C.display_name(folder)}: some plan lifts at {len(yaws_deg) - len(none)}/{len(yaws_deg)} yaws "
               f"(none at {none}); per plan: {per_plan}; the rehearsal's order switches {C.plan_switches(rehearsal)} times, "
-              f"the fewest possible {n_steady} ({time.time() - t0:.0f} s) -> {stem}.json, .png", flush=True)
+              f"the fewest possible {n_steady} ({seconds:.0f} s) -> {stem}.json, .png", flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    C.run_main(main)
