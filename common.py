@@ -1430,6 +1430,11 @@ def plan_switches(choice: np.ndarray) -> int:
     return int((c != np.roll(c, 1)).sum()) if len(c) > 1 else 0
 
 
+def first_that_lifts(lifts: np.ndarray) -> np.ndarray:
+    """The rehearsal's choice per yaw of a Y x P lift map: the first plan that lifts (-1: none)."""
+    return np.where(lifts.any(1), np.argmax(lifts, 1), -1)
+
+
 def fewest_switches(lifts: np.ndarray) -> tuple[np.ndarray, int]:
     """lifts: Y x P booleans (yaw i of an even circle, plan p). A plan per yaw among those that lift
     there (-1 where none does), changing plan as rarely as possible around the circle, and among as
@@ -1559,8 +1564,7 @@ class ScriptedExpert:
         lifts = np.concatenate([first, rest], axis=1)
         choice, changes = fewest_switches(lifts)
         self.steady = (menu, choice)
-        rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
-        return lifts, plan_switches(rehearsal), changes
+        return lifts, plan_switches(first_that_lifts(lifts)), changes
 
     def run(self, obs: dict, plan: Plan, live=None) -> bool:
         """One episode from a freshly reset env; stops early once the lift has visibly failed."""

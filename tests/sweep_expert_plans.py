@@ -91,7 +91,7 @@ def main():
         else:
             lifts = sweep(name, yaws_deg, plans, tuple(args.xy), args.seed)
             seconds = round(time.time() - t0, 1)
-        rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
+        rehearsal = C.first_that_lifts(lifts)
         steady, n_steady = C.fewest_switches(lifts)
         C.save_json_atomic(stem.with_suffix(".json"), dict(
             name=C.display_name(folder), yaws_deg=yaws_deg.tolist(), xy=list(args.xy), plans=[q[0] for q in plans],

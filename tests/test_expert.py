@@ -136,7 +136,7 @@ def test_the_fewest_switches_choice_of_plan():
     choice, n = fewest_switches(lifts)
     assert n == 2 == switches(choice)                           # plan 0 -> 1 -> 0: two switches is the least
     assert choice[5] == -1 and all(lifts[i, c] for i, c in enumerate(choice) if c >= 0)
-    rehearsal = np.array([int(np.argmax(r)) if r.any() else -1 for r in lifts])
+    rehearsal = C.first_that_lifts(lifts)
     assert switches(rehearsal) >= n
     # one plan lifts everywhere: no switch; where two do, the earlier one
     choice, n = fewest_switches(np.array([[1, 0, 1], [1, 1, 1], [0, 1, 1], [1, 0, 1]], bool))
