@@ -118,6 +118,8 @@ def parse_args():
     p.add_argument("--keypoint-noise", type=float, default=0.0, help="DVK, training only: the std of a Gaussian "
                    "added to every keypoint coordinate of a training row (image units: a patch is 2/grid wide; "
                    "common.augment_keypoints; default 0)")
+    p.add_argument("--std-floor", type=float, default=0.0, help="DVK: standardise each keypoint coordinate by "
+                   "max(its std, this) (image units; 0.125 = one patch of a 16 x 16 grid; default 0: its std)")
     p.add_argument("--visual-bottleneck", type=int, default=0, help="MLP on a frozen-ViT state: pass the visual "
                    "state through a 256-wide MLP to this many numbers before the head (default 0: the paper's, none)")
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
@@ -295,12 +297,13 @@ def train(args, budget):
                          f"not {args.encoder}'s; drop it")
     augment = C.keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
     bottleneck = C.visual_bottleneck(args.encoder, args.head, args.visual_bottleneck)
+    floor = C.std_floor(args.encoder, args.std_floor)
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **({"first_frame": args.first_frame} if args.first_frame else {}),
-                **augment, **bottleneck,                          # augment: a record, 05 ignores it
+                **augment, **bottleneck, **floor,                 # augment: a record, 05 ignores it
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions

@@ -3001,10 +3001,14 @@ class BCPolicy(nn.Module):
 
     def set_normalisation(self, states, proprio) -> None:
         """Standardise the input with the training set's statistics (constant inputs keep std 1);
-        a learned image feature has no fixed statistics, so only proprio is standardised then."""
+        a learned image feature has no fixed statistics, so only proprio is standardised then.
+        04 --std-floor F: no visual column's std below F (a keypoint that only flickers between
+        neighbouring patches is not blown up to the size of one that follows the object)."""
         x = proprio if self.image_encoder is not None else torch.cat([states, proprio], -1)
         x = x.reshape(-1, x.shape[-1])
         std = x.std(0)
+        if self.spec.get("std_floor") and states is not None:
+            std[:states.shape[-1]] = std[:states.shape[-1]].clamp_min(self.spec["std_floor"])
         self.in_mean[-x.shape[1]:] = x.mean(0)
         self.in_std[-x.shape[1]:] = torch.where(std > 1e-6, std, torch.ones_like(std))
 
@@ -3130,6 +3134,15 @@ def visual_bottleneck(encoder: str, head: str, D: int) -> dict:
         raise DVKError(f"--visual-bottleneck D (D >= 1) is for the MLP on a frozen-ViT state (dvk, dvk_sub, cls, "
                        f"cls_gem), not {encoder}-{head} with D = {D}; drop it")
     return {"visual_bottleneck": D} if D else {}
+
+
+def std_floor(encoder: str, floor: float) -> dict:
+    """04 --std-floor F, checked: {std_floor: F} for BCPolicy's spec (keypoints only: F is in image
+    units, a patch is 2/grid wide), {} for none."""
+    if floor and (encoder not in KEYPOINT_STATES or not 0 < floor < 2):
+        raise DVKError(f"--std-floor F (0 < F < 2, image units) is for the keypoint states (dvk, dvk_sub), "
+                       f"not {encoder} with F = {floor}; drop it")
+    return {"std_floor": floor} if floor else {}
 
 
 def augment_keypoints(x, gen, keypoint_swap: float = 0.0, keypoint_noise: float = 0.0) -> torch.Tensor:

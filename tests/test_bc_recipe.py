@@ -376,20 +376,49 @@ def test_keypoint_noise_is_a_fresh_gaussian_of_the_given_std():
 
 
 def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
-    """04 --keypoint-swap (with --keypoint-noise) trains the tiny DVK-MLP and records both in the policy's spec
-    (05 runs the policy as any other); on state-mlp, which has no keypoints, it is a one-line error
-    that leaves no run folder behind."""
+    """04 --keypoint-swap (with --keypoint-noise and --std-floor) trains the tiny DVK-MLP and records
+    all three in the policy's spec (05 runs the policy as any other; the floor is in its in_std); on
+    state-mlp, which has no keypoints, each is a one-line error that leaves no run folder behind."""
     common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
               "--references", chain["features"] / "references.npz", "--runs", tmp_path, "--eval-rollouts", 0]
-    run("04_train_bc.py", *common, "--keypoint-swap", 0.2, "--keypoint-noise", 0.05, "--name", "swap")
-    _, meta = C.load_policy(tmp_path / "swap" / "policy.pt", "04")
+    run("04_train_bc.py", *common, "--keypoint-swap", 0.2, "--keypoint-noise", 0.05, "--std-floor", 0.125,
+        "--name", "swap")
+    model, meta = C.load_policy(tmp_path / "swap" / "policy.pt", "04")
     assert meta["spec"]["keypoint_swap"] == 0.2 and meta["spec"]["keypoint_noise"] == 0.05 and meta["epoch"] == 20
+    assert meta["spec"]["std_floor"] == 0.125 and model.in_std[:model.z].min() >= 0.125    # the floor travels to 05
     losses = [json.loads(l)["loss"] for l in (tmp_path / "swap" / "train_log.jsonl").read_text().splitlines()]
     assert np.isfinite(losses).all() and losses[-1] < losses[0]
     line = user_error("04_train_bc.py", *common, "--encoder", "state", "--keypoint-swap", 0.2)
     assert "--keypoint-swap" in line and "state" in line
     assert "--keypoint-noise" in user_error("04_train_bc.py", *common, "--keypoint-noise", -0.1)
+    assert "--std-floor" in user_error("04_train_bc.py", *common, "--encoder", "state", "--std-floor", 0.125)
     assert not (tmp_path / "inter_state-mlp_s0").exists()                     # refused before any run folder
+
+
+def test_std_floor_caps_how_far_a_flickering_keypoint_is_scaled_up():
+    """BCPolicy.set_normalisation with --std-floor 0.125 (one patch of a 16 x 16 grid): a keypoint
+    coordinate that moves one patch in 1 of 60 demos (std 0.016) is divided by 0.125, not by its std
+    (which would make that one patch a jump of 7.7 standard units); one that follows the object over
+    the image keeps its own std, and so does the proprio, however small its std."""
+    g = torch.Generator().manual_seed(0)
+    flicker = torch.zeros(60)
+    flicker[7] = 0.125                                                        # one demo, one patch
+    moving = torch.rand(60, generator=g) * 1.6 - 0.8                          # the object's keypoint
+    states = torch.stack([flicker, moving], 1)                                # 60 x 2
+    proprio = torch.rand(60, C.PROPRIO_DIM, generator=g) * 1e-3               # std ~3e-4
+    spec = {"encoder": "dvk", "head": "mlp", "state_dim": 2, "hidden": [8]}
+    plain, floored = C.BCPolicy(spec), C.BCPolicy({**spec, "std_floor": 0.125})
+    plain.set_normalisation(states, proprio)
+    floored.set_normalisation(states, proprio)
+    assert abs(float(plain.in_std[0]) - 0.125 / 60 ** 0.5) < 1e-3 and float(floored.in_std[0]) == 0.125
+    jump = lambda model: float((states[7, 0] - model.in_mean[0]) / model.in_std[0])
+    assert abs(jump(plain) - 7.6) < 0.2 and abs(jump(floored) - 0.98) < 0.02
+    assert torch.equal(plain.in_std[1:], floored.in_std[1:])                 # the moving keypoint, the proprio
+    assert float(floored.in_std[2:].max()) < 1e-3
+    assert C.std_floor("dvk", 0) == {} and C.std_floor("dvk_sub", 0.125) == {"std_floor": 0.125}
+    for encoder, floor in (("state", 0.125), ("cls", 0.125), ("dvk", -0.1), ("dvk", 2.0)):
+        with pytest.raises(C.DVKError, match="--std-floor"):
+            C.std_floor(encoder, floor)
 
 
 def test_first_frame_only_trains_and_rolls_out(chain, tmp_path):
