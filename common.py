@@ -3002,13 +3002,14 @@ class BCPolicy(nn.Module):
     def set_normalisation(self, states, proprio) -> None:
         """Standardise the input with the training set's statistics (constant inputs keep std 1);
         a learned image feature has no fixed statistics, so only proprio is standardised then.
-        04 --std-floor F: no visual column's std below F (a keypoint that only flickers between
-        neighbouring patches is not blown up to the size of one that follows the object)."""
+        04 --std-floor F: no varying visual column's std below F (a keypoint that only flickers
+        between neighbouring patches is not blown up to the size of one that follows the object)."""
         x = proprio if self.image_encoder is not None else torch.cat([states, proprio], -1)
         x = x.reshape(-1, x.shape[-1])
         std = x.std(0)
-        if self.spec.get("std_floor") and states is not None:
-            std[:states.shape[-1]] = std[:states.shape[-1]].clamp_min(self.spec["std_floor"])
+        if self.spec.get("std_floor") and states is not None:          # a constant column keeps std 1 below
+            v = std[:states.shape[-1]]
+            std[:states.shape[-1]] = torch.where(v > 1e-6, v.clamp_min(self.spec["std_floor"]), v)
         self.in_mean[-x.shape[1]:] = x.mean(0)
         self.in_std[-x.shape[1]:] = torch.where(std > 1e-6, std, torch.ones_like(std))
 

@@ -75,6 +75,10 @@ def main():
     refs = C.load_npz(args.features / "references.npz", "03_cluster_references.py", require=("reference_features",))["reference_features"]
     m, patch = len(refs), 2 / int(meta["grid"])
     std = model.in_std[:2 * m].numpy()                                   # 2m: the keypoints' part of the input
+    small = std < patch
+    print(f"{args.policy}: {int(small.sum())} of {2 * m} keypoint coordinates are standardised by a std below one "
+          f"patch ({patch:.3f}; median of those {np.median(std[small]) if small.any() else float('nan'):.3f}, "
+          f"of all {np.median(std):.3f}){'; --std-floor ' + str(model.spec['std_floor']) if model.spec.get('std_floor') else ''}")
     vits = {}                                                            # one ViT per stage-02 setting: loaded once
     for name in args.objects:
         folder = C.folder_name(name)

@@ -398,23 +398,24 @@ def test_keypoint_swap_trains_dvk_and_refuses_other_states(chain, tmp_path):
 def test_std_floor_caps_how_far_a_flickering_keypoint_is_scaled_up():
     """BCPolicy.set_normalisation with --std-floor 0.125 (one patch of a 16 x 16 grid): a keypoint
     coordinate that moves one patch in 1 of 60 demos (std 0.016) is divided by 0.125, not by its std
-    (which would make that one patch a jump of 7.7 standard units); one that follows the object over
-    the image keeps its own std, and so does the proprio, however small its std."""
+    (which would make that one patch a jump of 7.6 standard units); one that follows the object over
+    the image keeps its own std, one that never moves keeps 1 (as without the floor), and the proprio
+    its own std, however small."""
     g = torch.Generator().manual_seed(0)
     flicker = torch.zeros(60)
     flicker[7] = 0.125                                                        # one demo, one patch
     moving = torch.rand(60, generator=g) * 1.6 - 0.8                          # the object's keypoint
-    states = torch.stack([flicker, moving], 1)                                # 60 x 2
+    states = torch.stack([flicker, moving, torch.full((60,), 0.3)], 1)        # 60 x 3: + one that never moves
     proprio = torch.rand(60, C.PROPRIO_DIM, generator=g) * 1e-3               # std ~3e-4
-    spec = {"encoder": "dvk", "head": "mlp", "state_dim": 2, "hidden": [8]}
+    spec = {"encoder": "dvk", "head": "mlp", "state_dim": 3, "hidden": [8]}
     plain, floored = C.BCPolicy(spec), C.BCPolicy({**spec, "std_floor": 0.125})
     plain.set_normalisation(states, proprio)
     floored.set_normalisation(states, proprio)
     assert abs(float(plain.in_std[0]) - 0.125 / 60 ** 0.5) < 1e-3 and float(floored.in_std[0]) == 0.125
     jump = lambda model: float((states[7, 0] - model.in_mean[0]) / model.in_std[0])
     assert abs(jump(plain) - 7.6) < 0.2 and abs(jump(floored) - 0.98) < 0.02
-    assert torch.equal(plain.in_std[1:], floored.in_std[1:])                 # the moving keypoint, the proprio
-    assert float(floored.in_std[2:].max()) < 1e-3
+    assert torch.equal(plain.in_std[1:], floored.in_std[1:])       # the moving and the still keypoint, the proprio
+    assert float(floored.in_std[2]) == 1.0 and float(floored.in_std[3:].max()) < 1e-3
     assert C.std_floor("dvk", 0) == {} and C.std_floor("dvk_sub", 0.125) == {"std_floor": 0.125}
     for encoder, floor in (("state", 0.125), ("cls", 0.125), ("dvk", -0.1), ("dvk", 2.0)):
         with pytest.raises(C.DVKError, match="--std-floor"):
