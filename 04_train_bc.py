@@ -112,6 +112,9 @@ def parse_args():
                    "episode's first frame (the object seen before the arm comes near; it does not move until grasped): "
                    "beside the current frame's (the flag alone) or 'only' in its place (the ViT then runs once per "
                    "rollout); for the frozen-ViT states (dvk, dvk_sub, cls, cls_gem)")
+    p.add_argument("--first-frame-jitter", type=int, default=1, help="with --first-frame, training only: each "
+                   "row's first frame is drawn from its episode's first N frames (the object still, the keypoints' "
+                   "flicker real; common.jittered_first_frames); default 1: frame 0")
     p.add_argument("--keypoint-swap", type=float, default=0.0, help="DVK, training only: each keypoint of a "
                    "training row is, with this probability, swapped for the same reference's keypoint in another "
                    "row of the batch (common.swap_keypoints; default 0: the paper's plain BC)")
@@ -295,6 +298,9 @@ def train(args, budget):
     if args.first_frame and args.encoder not in C.VIT_STATES:
         raise C.DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
                          f"not {args.encoder}'s; drop it")
+    if args.first_frame_jitter != 1 and (not args.first_frame or args.head != "mlp" or args.first_frame_jitter < 1):
+        raise C.DVKError(f"--first-frame-jitter N (N >= 1) draws the MLP's --first-frame state from the episode's "
+                         f"first N frames; it needs --first-frame and the mlp head (got N = {args.first_frame_jitter})")
     augment = C.keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
     bottleneck = C.visual_bottleneck(args.encoder, args.head, args.visual_bottleneck)
     floor = C.std_floor(args.encoder, args.std_floor)
@@ -303,6 +309,7 @@ def train(args, budget):
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **({"first_frame": args.first_frame} if args.first_frame else {}),
+                **({"first_frame_jitter": args.first_frame_jitter} if args.first_frame_jitter != 1 else {}),
                 **augment, **bottleneck, **floor,                 # augment: a record, 05 ignores it
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
@@ -315,6 +322,7 @@ def train(args, budget):
     if args.history > 1 and args.head != "mlp":
         raise C.DVKError("--history is for the MLP head (the RNN keeps its own memory)")
     S = C.with_history(S, starts, args.history, C.HISTORY_OF[args.history_of])     # T x (9 + (K-1) c)
+    X_frames = X                                                                   # T x D: each frame's own
     if args.first_frame:                                                           # T x 2D, or T x D ('only')
         X = C.with_first_frame(X, starts, args.first_frame)
     spec["state_dim"] = 0 if image else int(X.shape[1])
@@ -353,7 +361,11 @@ def train(args, budget):
         losses = []
         for _ in range(cfg["steps"]):
             idx = minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
-            x = C.augment_keypoints(X[idx], gen, **augment) if augment else X[idx]        # B x 2m
+            x = X[idx]                                                                   # B x D
+            if args.first_frame_jitter > 1:          # the first frame's state from one of its first N frames
+                jit = X_frames[C.jittered_first_frames(idx, starts, args.first_frame_jitter, gen)]
+                x = jit if args.first_frame == "only" else torch.cat([X_frames[idx], jit], 1)
+            x = C.augment_keypoints(x, gen, **augment) if augment else x                  # B x 2m
             loss = model.loss(x, S[idx], Y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()

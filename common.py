@@ -3086,6 +3086,17 @@ def with_first_frame(states, starts, mode: str = "beside") -> torch.Tensor:
     return first if mode == "only" else torch.cat([states, first], 1)
 
 
+def jittered_first_frames(idx, starts, n: int, gen) -> torch.Tensor:
+    """B frame indices -> B indices: for each, a frame drawn uniformly from its episode's first n
+    (04 --first-frame-jitter n, training only; n = 1: the first frame itself). One step after frame 0
+    the arm has barely moved and the object not at all, yet about 11 of the 50 keypoints already sit
+    on another patch (near-tied references flip; README): the still input K(I_0) of one demo becomes
+    a cloud of such real flickers with the same object pose, not one point the MLP can key on."""
+    first = episode_first_frames(starts)[idx]                                      # B
+    length = torch.as_tensor(np.repeat(np.diff(starts), np.diff(starts)))[idx]     # B: its episode's frames
+    return first + (torch.rand(len(idx), generator=gen) * length.clamp(max=n)).long()   # B
+
+
 def swap_keypoints(x, p: float, gen) -> torch.Tensor:
     """B x 2m keypoint states -> B x 2m (04 --keypoint-swap, training only): each keypoint (its x
     and y together) of each row is, with probability p, replaced by the same reference's keypoint

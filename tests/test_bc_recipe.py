@@ -422,23 +422,43 @@ def test_std_floor_caps_how_far_a_flickering_keypoint_is_scaled_up():
             C.std_floor(encoder, floor)
 
 
+def test_jittered_first_frames_stay_in_the_episodes_first_n():
+    """common.jittered_first_frames (04 --first-frame-jitter): every row's drawn frame lies among its own
+    episode's first n frames (an episode shorter than n: among its frames), each of them drawn (4000
+    rows, all offsets seen, about equally often), repeatably per seed; n = 1 is the first frame itself."""
+    starts = np.array([0, 5, 7, 20])                                         # episodes of 5, 2 and 13 frames
+    idx = torch.arange(20).repeat(200)                                       # 4000 rows
+    first = C.episode_first_frames(starts)[idx]
+    drawn = C.jittered_first_frames(idx, starts, 3, torch.Generator().manual_seed(0))
+    offset = drawn - first
+    assert set(offset[first == 0].tolist()) == {0, 1, 2} and set(offset[first == 7].tolist()) == {0, 1, 2}
+    assert set(offset[first == 5].tolist()) == {0, 1}                        # the 2-frame episode
+    assert abs(float((offset[first == 7] == 2).float().mean()) - 1 / 3) < 0.03
+    assert torch.equal(drawn, C.jittered_first_frames(idx, starts, 3, torch.Generator().manual_seed(0)))
+    assert torch.equal(C.jittered_first_frames(idx, starts, 1, torch.Generator().manual_seed(1)), first)
+
+
 def test_first_frame_only_trains_and_rolls_out(chain, tmp_path):
-    """04 --first-frame only (with --visual-bottleneck 8) trains the tiny DVK-MLP on K(I_0) alone (its
-    input is 2m wide, as the plain policy's, squeezed to 8 numbers before the head), records both in
-    its spec and runs its rollout check in the real env; on state-mlp, which has no frozen-ViT state,
-    either is a one-line error that leaves no run folder."""
+    """04 --first-frame only (with --visual-bottleneck 8 and --first-frame-jitter 3) trains the tiny
+    DVK-MLP on K(I_0) alone (its input is 2m wide, as the plain policy's, squeezed to 8 numbers before
+    the head), records all three in its spec and runs its rollout check in the real env; on state-mlp,
+    which has no frozen-ViT state, either is a one-line error that leaves no run folder, and so is a
+    jitter without --first-frame."""
     common = ["--preset", "tiny", "--demos", chain["demos"], "--features", chain["features"],
               "--references", chain["features"] / "references.npz", "--runs", tmp_path]
-    run("04_train_bc.py", *common, "--first-frame", "only", "--visual-bottleneck", 8, "--name", "first")
+    run("04_train_bc.py", *common, "--first-frame", "only", "--visual-bottleneck", 8, "--first-frame-jitter", 3,
+        "--name", "first")
     model, meta = C.load_policy(tmp_path / "first" / "policy.pt", "04")
     m = len(meta["references"])
     assert meta["spec"]["first_frame"] == "only" and meta["spec"]["state_dim"] == 2 * m
+    assert meta["spec"]["first_frame_jitter"] == 3
     assert meta["spec"]["visual_bottleneck"] == 8 and model.bottleneck[0].in_features == 2 * m
     assert model.head.net[0].in_features == 8 + C.PROPRIO_DIM                    # the head sees 8 visual numbers
     assert meta["selection"]["lifts"] and meta["epoch"] == 20                  # the check ran closed loop
     line = user_error("04_train_bc.py", *common, "--encoder", "state", "--first-frame", "only")
     assert "--first-frame" in line and "state" in line
     assert "--visual-bottleneck" in user_error("04_train_bc.py", *common, "--encoder", "state", "--visual-bottleneck", 8)
+    assert "--first-frame-jitter" in user_error("04_train_bc.py", *common, "--first-frame-jitter", 3)   # no --first-frame
     assert not (tmp_path / "inter_state-mlp_s0").exists()
 
 
