@@ -3,6 +3,7 @@ the lifts per seed and object, the total with its Wilson interval, and the gap t
 the seeds both ran, with Newcombe's interval (a gap is a lead only where it excludes 0).
 
     python tests/compare_arms.py results/comparison60_first0/inter_dvk-mlp.json results/comparison60_first0_wd0.1/inter_dvk-mlp.json
+    python tests/compare_arms.py BASE.json ARM.json --seeds 3 4            # the seeds added later, alone
 
 05 --merge compares methods within one results folder; the arms of one method (04 flags) live in
 folders of their own, hence this tool. A diagnosis tool, not a test.
@@ -36,13 +37,16 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("base", type=Path, help="the base arm's results JSON")
     p.add_argument("arms", type=Path, nargs="+", help="the other arms' results JSONs")
+    p.add_argument("--seeds", type=int, nargs="+", help="only these seeds (e.g. the ones added after a first "
+                   "look, alone); default: every seed both ran")
     args = p.parse_args()
     base = lifts(args.base)
     for path in args.arms:
         arm = lifts(path)
-        seeds = sorted(set(arm) & set(base))
+        seeds = sorted(set(arm) & set(base) & set(args.seeds or arm))
         if not seeds:
-            raise C.DVKError(f"{path} and {args.base} share no seed: roll out the same seeds (05 --seeds)")
+            raise C.DVKError(f"{path} and {args.base} share no seed{' of --seeds' if args.seeds else ''}: "
+                             f"roll out the same seeds (05 --seeds)")
         objects = list(arm[seeds[0]])                     # matched: the base over the arm's objects only
         missing = [o for o in objects if any(o not in base[s] for s in seeds)]
         if missing:

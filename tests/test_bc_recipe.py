@@ -527,7 +527,8 @@ def test_top2_margin_is_the_lead_of_the_best_patch():
 def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     """tests/compare_arms.py: lifts per seed and object from 05's JSON; the gap to the base arm is taken
     over the seeds and objects both ran only (planted: the base's extra seed 2, its extra object and an
-    object it never rolled out are left out) with Newcombe's interval."""
+    object it never rolled out are left out) with Newcombe's interval; --seeds narrows the seeds further
+    (a seed only one arm ran is a one-line error)."""
     tool = diagnosis_tool("compare_arms")
 
     def results(path, seeds, extra=False):                           # {seed: lifts of 10} for one object
@@ -544,3 +545,6 @@ def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     assert tool.total(tool.lifts(base), [0, 1], ["Mug D"]) == (6, 20)
     out = run("tests/compare_arms.py", base, arm).stdout
     assert "14/20 = 70%" in out and "6/20 = 30%" in out and "+40.0 [+9.0, +61.9]" in out, out
+    out = run("tests/compare_arms.py", base, arm, "--seeds", 1, 2).stdout          # seed 1 alone: both ran it
+    assert "8/10 = 80%" in out and "4/10 = 40%" in out and "(seeds 1)" in out, out
+    assert "share no seed" in user_error("tests/compare_arms.py", base, arm, "--seeds", 2)
