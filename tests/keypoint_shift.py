@@ -11,7 +11,9 @@ stage 02's keys). Where a 1 cm shift moves K(I_0) farther than the demos lie fro
 keypoints do not tell a shifted placement from another demo's, and a policy fitted to the demos'
 K(I_0) treats it as a new state. Also per reference, the margin between its best and second-best
 patch similarity at the demos' first frames: a near-tie flips with any change of the image (the
-ViT's attention is global, so the object's shift changes every patch's feature a little).
+ViT's attention is global, so the object's shift changes every patch's feature a little); and how
+many keypoints already sit on another patch 1, 2, 4 and 8 steps into the same demos, the object not
+yet touched (what 04 --first-frame-jitter trains on).
 
 --soft T does the same for a soft keypoint instead of the paper's argmax: the similarity-weighted mean
 patch position, softmax(similarity / T) over the patches (soft_keypoints), standardised by its own
@@ -120,6 +122,12 @@ def main():
               f"that demo's nearest neighbour in {int((a[:, 2] > a[:, 3]).sum())} of {len(a)}")
         print(f"   references whose best patch leads the second by < 0.01 cosine at a demo's first frame: median "
               f"{np.median((margin < 0.01).sum(1)):.0f} of {m} (< 0.02: {np.median((margin < 0.02).sum(1)):.0f})")
+        later = {j: C.keypoints_from_keys(f["keys"][f["episode_starts"][:args.n] + j], refs).flatten(1).numpy()
+                 for j in (1, 2, 4, 8)}                                   # the same demos j steps on (stage 02)
+        flips = {j: np.median((np.abs(k - trained[:args.n]).reshape(len(k), m, 2).max(2) > 1e-6).sum(1))
+                 for j, k in later.items()}
+        print(f"   keypoints on another patch than at frame 0, the object not yet touched (median of the {args.n} "
+              f"demos): " + ", ".join(f"{v:.0f} at step {j}" for j, v in flips.items()))
 
 
 if __name__ == "__main__":
