@@ -298,9 +298,7 @@ def train(args, budget):
     if args.first_frame and args.encoder not in C.VIT_STATES:
         raise C.DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
                          f"not {args.encoder}'s; drop it")
-    if args.first_frame_jitter != 1 and (not args.first_frame or args.head != "mlp" or args.first_frame_jitter < 1):
-        raise C.DVKError(f"--first-frame-jitter N (N >= 1) draws the MLP's --first-frame state from the episode's "
-                         f"first N frames; it needs --first-frame and the mlp head (got N = {args.first_frame_jitter})")
+    jitter = C.first_frame_jitter(args.first_frame, args.head, args.first_frame_jitter)
     augment = C.keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
     bottleneck = C.visual_bottleneck(args.encoder, args.head, args.visual_bottleneck)
     floor = C.std_floor(args.encoder, args.std_floor)
@@ -309,8 +307,7 @@ def train(args, budget):
     spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
                 grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **({"first_frame": args.first_frame} if args.first_frame else {}),
-                **({"first_frame_jitter": args.first_frame_jitter} if args.first_frame_jitter != 1 else {}),
-                **augment, **bottleneck, **floor,                 # augment: a record, 05 ignores it
+                **jitter, **augment, **bottleneck, **floor,       # jitter, augment: a record, 05 ignores them
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
@@ -361,10 +358,8 @@ def train(args, budget):
         losses = []
         for _ in range(cfg["steps"]):
             idx = minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
-            x = X[idx]                                                                   # B x D
-            if args.first_frame_jitter > 1:          # the first frame's state from one of its first N frames
-                jit = X_frames[C.jittered_first_frames(idx, starts, args.first_frame_jitter, gen)]
-                x = jit if args.first_frame == "only" else torch.cat([X_frames[idx], jit], 1)
+            x = (C.jittered_batch(X_frames, idx, starts, args.first_frame_jitter, args.first_frame, gen)
+                 if jitter else X[idx])                                                   # B x D
             x = C.augment_keypoints(x, gen, **augment) if augment else x                  # B x 2m
             loss = model.loss(x, S[idx], Y[idx])
             opt.zero_grad(set_to_none=True)

@@ -3097,6 +3097,22 @@ def jittered_first_frames(idx, starts, n: int, gen) -> torch.Tensor:
     return first + (torch.rand(len(idx), generator=gen) * length.clamp(max=n)).long()   # B
 
 
+def first_frame_jitter(first_frame, head: str, n: int) -> dict:
+    """04 --first-frame-jitter N, checked: {first_frame_jitter: N} for the spec (a record; 05 feeds
+    K(I_0)), {} for N = 1."""
+    if n != 1 and (not first_frame or head != "mlp" or n < 1):
+        raise DVKError(f"--first-frame-jitter N (N >= 1) draws the MLP's --first-frame state from the episode's "
+                       f"first N frames; it needs --first-frame and the mlp head (got N = {n})")
+    return {"first_frame_jitter": n} if n != 1 else {}
+
+
+def jittered_batch(states, idx, starts, n: int, mode: str, gen) -> torch.Tensor:
+    """T x D per-frame states, B rows -> the rows' --first-frame input with each first-frame state
+    drawn from its episode's first n frames (jittered_first_frames): B x D ('only') or B x 2D."""
+    first = states[jittered_first_frames(idx, starts, n, gen)]                      # B x D
+    return first if mode == "only" else torch.cat([states[idx], first], 1)
+
+
 def swap_keypoints(x, p: float, gen) -> torch.Tensor:
     """B x 2m keypoint states -> B x 2m (04 --keypoint-swap, training only): each keypoint (its x
     and y together) of each row is, with probability p, replaced by the same reference's keypoint
