@@ -11,6 +11,7 @@ vote of stage 03 thresholds with tau (Amir et al.; paper Sec. IV). Nothing is tr
     python 02_extract_features.py --backbone dino_vits8 --weights dino_deitsmall8_pretrain.pth
     python 02_extract_features.py --preset paper --shard 1/3 --threads 1   # objects 1 and 4 of 6 (finished ones skipped)
     python 02_extract_features.py --demos demos120 --out features120 --reuse features60  # new episodes only
+    python 02_extract_features.py --first-frames 5 --image-size 448 --out features_448f5   # the still input's frames
 
 Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). Writes features/<folder>.npz:
     keys          float16 T x N x N x 384   last-block 'key' facet, heads concatenated
@@ -20,6 +21,10 @@ Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). W
     backbone, grid (N), image_size (the ViT's input side), demo_image_size, frames (T of the demo),
     episode_starts (copied from the demo), object, dtype, image_hash (uint64 T: each frame's digest,
     what --reuse matches)
+With --first-frames N only each episode's first N frames are computed (common.held_frames): the
+arrays hold those R rows, in order, and first_frames = N is recorded. That is all that 04's still
+input (--first-frame only, --first-frame-jitter <= N) and 03 --first-frames read, at 1/15 of the
+cost (a `cpu` demo has about 80 frames): what makes a 448 px ViT input affordable here.
 bf16 is the default on CPUs with AVX-512: its keys agree with fp32 at cosine >= 0.9998 (measured
 minimum; the tests require > 0.999) and it runs 2.5-2.8x faster (README, "Stage 02"). An AVX2-only
 CPU has no native bf16 and defaults to fp32 (common.NATIVE_BF16). The run ends with the measured frames/s.
@@ -60,6 +65,8 @@ def parse_args():
     p.add_argument("--reuse", type=Path, help="a previous 02 output folder: the leading episodes it holds with the same "
                    "frames (01 --demos 120 repeats a 60-demo run's episodes by seed) are copied, not recomputed; checked "
                    "by frame digest, or for files without one by re-running the ViT on each episode's first and last frame")
+    p.add_argument("--first-frames", type=int, default=0, help="compute only each episode's first N frames (the "
+                   "still input's: 04 --first-frame only, 03 --first-frames); default 0: every frame")
     C.add_shard_args(p, "objects")
     return p.parse_args()
 
@@ -72,25 +79,27 @@ def load_demo_images(path: Path, name: str, preset: str) -> tuple[np.ndarray, di
                         camera=np.str_(C.camera_view(demo)))
 
 
-def is_finished(path: Path, backbone: str, image_size: int, frames: int, camera: str) -> bool:
+def is_finished(path: Path, backbone: str, image_size: int, frames: int, camera: str, first_frames: int) -> bool:
     """A features file is finished when it was made with this backbone and input size from a demo
-    with this many frames and camera (a recollected demo, or another backbone, is recomputed)."""
+    with this many frames and camera, of the same frames (--first-frames) (a recollected demo, or
+    another backbone, is recomputed)."""
     if not path.exists():
         return False
     try:
         with np.load(path, allow_pickle=False) as f:
             made = (str(f["backbone"]), int(f["image_size"]), int(f["frames"]),
-                    C.recorded_camera(f))
+                    C.recorded_camera(f), int(f["first_frames"]) if "first_frames" in f.files else 0)
             if "cls" not in f.files:
                 print(f"{path} predates the [CLS]/GeM outputs; recomputing it")
                 return False
     except (OSError, KeyError, ValueError):
         print(f"{path} is unreadable or lacks backbone/image_size/frames; recomputing it")
         return False
-    if made == (backbone, image_size, frames, camera):
+    if made == (backbone, image_size, frames, camera, first_frames):
         return True
-    print(f"{path} was made with {made[0]} at {made[1]} px from {made[2]} frames ({made[3]} camera); recomputing "
-          f"for {backbone} at {image_size} px from {frames} frames ({camera} camera)")
+    held = lambda n: f"the first {n} of each episode" if n else "all"  # noqa: E731
+    print(f"{path} was made with {made[0]} at {made[1]} px from {made[2]} frames ({made[3]} camera, {held(made[4])}); "
+          f"recomputing for {backbone} at {image_size} px from {frames} frames ({camera} camera, {held(first_frames)})")
     return False
 
 
@@ -110,6 +119,9 @@ def reusable_frames(prev_path: Path, images, starts, hashes, model, args, image_
         return 0, 0, {}
     f = C.load_npz(prev_path, "02_extract_features.py", require=("keys", "saliency", "cls", "gem", "episode_starts"))
     made = (str(f["backbone"]), int(f["image_size"]), str(f["dtype"]), C.recorded_camera(f))
+    if int(f.get("first_frames", 0)):
+        print(f"--reuse: {prev_path} holds only each episode's first {int(f['first_frames'])} frames; nothing reused")
+        return 0, 0, {}
     if made != (args.backbone, image_size, args.dtype, camera):
         print(f"--reuse: {prev_path} was made with {made}, not {(args.backbone, image_size, args.dtype, camera)}; "
               f"nothing reused")
@@ -156,6 +168,9 @@ def main():
         torch.set_num_threads(args.threads)
     if args.batch_size < 1:
         raise C.DVKError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.first_frames < 0 or args.first_frames and args.reuse:
+        raise C.DVKError(f"--first-frames N computes each episode's first N >= 1 frames (0: all), without --reuse; "
+                         f"got {args.first_frames}{' with --reuse' if args.reuse else ''}")
     if args.reuse and not args.reuse.is_dir():
         raise C.DVKError(f"--reuse {args.reuse} is not a folder; give a previous `02_extract_features.py --out` folder")
     demo_paths = [C.demo_path(args.demos, f) for f in folders]
@@ -175,11 +190,14 @@ def main():
     for name, folder, demo_path in zip(names, folders, demo_paths):
         path = out / f"{folder}.npz"
         images, copied = load_demo_images(demo_path, name, args.preset)
-        if not args.force and is_finished(path, args.backbone, image_size, len(images), str(copied["camera"])):
+        if not args.force and is_finished(path, args.backbone, image_size, len(images), str(copied["camera"]),
+                                          args.first_frames):
             print(f"{path} exists, skipping {name!r} (pass --force to recompute)")
             continue
         t0, c0 = time.perf_counter(), time.process_time()
-        hashes = image_hashes(images)                         # T
+        held = {"first_frames": np.int64(args.first_frames)} if args.first_frames else {}
+        images = images[C.held_frames({**copied, **held})] if held else images   # R = T, or each episode's first N
+        hashes = image_hashes(images)                         # R
         E, F, reused = (reusable_frames(args.reuse / f"{folder}.npz", images, copied["episode_starts"], hashes,
                                         model, args, image_size, str(copied["camera"]), dtype)
                         if args.reuse else (0, 0, {}))
@@ -194,8 +212,8 @@ def main():
         cpu_total += time.process_time() - c0
         C.save_npz_atomic(path, **arrays,                     # keys T x N x N x 384, saliency T x N x N, ...
                           backbone=np.str_(args.backbone), grid=np.int64(N), image_size=np.int64(image_size),
-                          frames=np.int64(len(images)), object=np.str_(folder), dtype=np.str_(args.dtype),
-                          image_hash=hashes, **copied)
+                          frames=np.int64(copied["episode_starts"][-1]), object=np.str_(folder),
+                          dtype=np.str_(args.dtype), image_hash=hashes, **held, **copied)
         done.append((name, len(images) - F, seconds))
         frames_total, seconds_total = frames_total + len(images) - F, seconds_total + seconds
 

@@ -144,9 +144,10 @@ def load_features(name: str, folder: str, features_dir: Path, preset: str) -> di
     f = C.load_npz(path, rerun, require=("keys", "saliency", "frames", "episode_starts", *FEATURE_FIELDS))
     keys, sal, N = f["keys"], f["saliency"], int(f["grid"])
     T = len(keys) if keys.ndim else 0
-    if keys.ndim != 4 or keys.shape[1:3] != (N, N) or sal.shape != (T, N, N) or T != int(f["frames"]) or T == 0:
+    held = len(C.held_frames(f)) if int(f.get("first_frames", 0)) else int(f["frames"])   # 02 --first-frames N: E x N
+    if keys.ndim != 4 or keys.shape[1:3] != (N, N) or sal.shape != (T, N, N) or T != held or T == 0:
         raise C.DVKError(f"{path}: keys {keys.shape} / saliency {sal.shape} are not T x {N} x {N} x D / "
-                         f"T x {N} x {N} with T = {int(f['frames'])}; re-extract it: {rerun} --force")
+                         f"T x {N} x {N} with T = {held}; re-extract it: {rerun} --force")
     if keys.dtype.kind != "f" or sal.dtype.kind != "f":
         raise C.DVKError(f"{path}: keys {keys.dtype} / saliency {sal.dtype} should be floats; "
                          f"re-extract it: {rerun} --force")
@@ -170,7 +171,11 @@ def check_same_extraction(feats: list[dict]) -> tuple[str, int, int]:
 def bag_of_features(feats: list[dict], every: int, first_frames: int | None = None):
     """Every k-th frame of each object (or the first_frames of each episode): keys (J*N*N) x 384
     float16, saliency J x N*N float32."""
-    rows = [np.concatenate([np.arange(s, min(s + first_frames, e)) for s, e in zip(f["episode_starts"][:-1], f["episode_starts"][1:])])
+    for f in feats:
+        if int(f.get("first_frames", 0)) and not first_frames:
+            raise C.DVKError(f"{f.get('path', 'features')} holds only each episode's first {int(f['first_frames'])} frames "
+                             f"(02 --first-frames); cluster them with --first-frames N (N <= {int(f['first_frames'])})")
+    rows = [C.feature_rows(f, C.first_frame_rows(f["episode_starts"], first_frames), f.get("path", "features"))
             if first_frames else slice(None, None, every) for f in feats]
     keys = np.concatenate([f["keys"][r] for f, r in zip(feats, rows)])        # J x N x N x 384
     sal = np.concatenate([f["saliency"][r] for f, r in zip(feats, rows)])     # J x N x N
@@ -195,10 +200,17 @@ def cluster(x: torch.Tensor, M: int, iters: int, seed: int, J: int, N: int):
     return res, sizes, seconds
 
 
+def first_episode_frames(f: dict) -> np.ndarray:
+    """The demo frames of the object's first episode that its features hold (all, or its first N)."""
+    held = C.held_frames(f)
+    return held[held < f["episode_starts"][1]]
+
+
 def figure_frames(f: dict, n: int) -> np.ndarray:
-    """n frame indices spread over the object's first episode (approach, grasp, lift)."""
-    s = f["episode_starts"]
-    return np.linspace(s[0], s[1] - 1, n).round().astype(int)
+    """n frame indices spread over the object's first episode (approach, grasp, lift; with 02
+    --first-frames its first N frames only)."""
+    held = first_episode_frames(f)
+    return held[np.linspace(0, len(held) - 1, n).round().astype(int)]
 
 
 def demo_images(name: str, folder: str, demos_dir: Path, f: dict, preset: str) -> np.ndarray:
@@ -221,7 +233,7 @@ def draw_keypoints(names, folders, feats, refs, images_of, n_frames, path):
     fig, axes = plt.subplots(len(names), n_frames, figsize=(2.6 * n_frames, 2.7 * len(names)), squeeze=False)
     for r, (name, folder, f) in enumerate(zip(names, folders, feats)):
         images, idx = images_of[folder], figure_frames(f, n_frames)
-        kp = C.keypoints_from_keys(f["keys"][idx], refs).numpy()              # n x m x 2 in [-1, 1]
+        kp = C.keypoints_from_keys(f["keys"][C.feature_rows(f, idx)], refs).numpy()   # n x m x 2 in [-1, 1]
         for c, (t, xy) in enumerate(zip(idx, kp)):
             S = images.shape[1]
             ax = axes[r, c]
@@ -236,9 +248,10 @@ def draw_keypoints(names, folders, feats, refs, images_of, n_frames, path):
 
 
 def approach_frame(f: dict) -> int:
-    """A frame 30% into the first episode: the gripper above the object, the object unoccluded."""
-    s = f["episode_starts"]
-    return int(round(s[0] + 0.3 * (s[1] - s[0])))
+    """A frame 30% into the first episode: the gripper above the object, the object unoccluded
+    (with 02 --first-frames: 30% into the frames held)."""
+    held = first_episode_frames(f)
+    return int(held[int(round(0.3 * len(held)))])
 
 
 def most_salient_reference(feats, refs) -> int:
@@ -246,7 +259,7 @@ def most_salient_reference(feats, refs) -> int:
     of highest saliency (on this task: a part of the object or the gripper, not the background)."""
     score = torch.zeros(len(refs))
     for f in feats:
-        t = approach_frame(f)
+        t = int(C.feature_rows(f, [approach_frame(f)])[0])                   # its row
         kp = C.keypoints_from_keys(f["keys"][t:t + 1], refs)[0]              # m x 2 in [-1, 1]
         N = f["saliency"].shape[-1]
         col, row = ((kp + 1) / 2 * N - 0.5).round().long().clamp(0, N - 1).unbind(-1)
@@ -261,8 +274,8 @@ def draw_similarity(names, folders, feats, ref, ref_rank, images_of, path):
     fig, axes = plt.subplots(1, len(names), figsize=(3.0 * len(names), 3.2), squeeze=False)
     r = torch.nn.functional.normalize(torch.as_tensor(ref).float(), dim=0)   # 384
     frames = [approach_frame(f) for f in feats]
-    sims = [(torch.nn.functional.normalize(torch.from_numpy(f["keys"][t]).float(), dim=-1) @ r).numpy()
-            for f, t in zip(feats, frames)]                                   # each N x N cosine
+    sims = [(torch.nn.functional.normalize(torch.from_numpy(f["keys"][C.feature_rows(f, [t])[0]]).float(), dim=-1)
+             @ r).numpy() for f, t in zip(feats, frames)]                     # each N x N cosine
     lo, hi = min(s.min() for s in sims), max(s.max() for s in sims)          # one colour scale for all
     for ax, name, folder, f, t, sim in zip(axes[0], names, folders, feats, frames, sims):
         images = images_of[folder]

@@ -183,7 +183,7 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
         return C.resize_images(demo["images"], resize)                           # T x S x S x 3
     feat = C.load_npz(args.features / f"{folder}.npz", C.command("02_extract_features.py", args.preset, [name],
                                                                   out=args.features),
-                      require=("keys", "backbone", "image_size", "grid"))
+                      require=("keys", "backbone", "image_size", "grid", "frames"))
     made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
     if args.encoder not in C.KEYPOINT_STATES and "features" not in refs:    # [CLS]: no references; the
         refs.update(backbone=made[0], image_size=made[1], grid=made[2],        # first object's features
@@ -194,12 +194,18 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
         raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
                          f"({made[2]}x{made[2]} grid) but {refs.get('features', args.references)} comes from "
                          f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); {redo} so they agree")
-    if len(demo["actions"]) != len(feat["keys"]) or C.recorded_camera(feat) != C.camera_view(demo):
+    if len(demo["actions"]) != int(feat["frames"]) or C.recorded_camera(feat) != C.camera_view(demo):
         redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
         raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames ({C.camera_view(demo)} camera) but "
-                         f"{len(feat['keys'])} feature frames ({C.recorded_camera(feat)} camera); rerun {redo}")
+                         f"{int(feat['frames'])} feature frames ({C.recorded_camera(feat)} camera); rerun {redo}")
+    held = int(feat.get("first_frames", 0))              # 02 --first-frames N: each episode's first N only
+    if held and (args.first_frame != "only" or args.first_frame_jitter > held):
+        raise C.DVKError(f"{args.features / folder}.npz holds each episode's first {held} frames only (02 --first-frames); "
+                         f"train the still input on them (--first-frame only, --first-frame-jitter <= {held}) or "
+                         f"re-extract every frame")
     args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
-    return C.vit_state_offline(args.encoder, feat, refs["reference_features"])     # T x D
+    state = C.vit_state_offline(args.encoder, feat, refs["reference_features"])   # R x D: the file's rows
+    return C.rows_to_frames(state, feat)                                          # T x D
 
 
 def build_dataset(names, args, refs, resize):

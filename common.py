@@ -3052,6 +3052,45 @@ def episode_first_frames(starts) -> torch.Tensor:
     return torch.as_tensor(np.repeat(starts[:-1], np.diff(starts)))
 
 
+def first_frame_rows(starts, n: int) -> np.ndarray:
+    """E + 1 episode offsets -> the demo frames of each episode's first n (all of a shorter one), in order."""
+    return np.concatenate([np.arange(s, min(s + n, e)) for s, e in zip(starts[:-1], starts[1:])]).astype(np.int64)
+
+
+def held_frames(features) -> np.ndarray:
+    """The demo frame of each row of a stage-02 file: every frame 0..T-1, or, from 02 --first-frames N,
+    each episode's first N (the still input's frames: all that 04 --first-frame only reads)."""
+    n, starts = int(features.get("first_frames", 0)), np.asarray(features["episode_starts"])
+    return first_frame_rows(starts, n) if n else np.arange(int(starts[-1]), dtype=np.int64)
+
+
+def feature_rows(features, frames, path="the features file") -> np.ndarray:
+    """Demo frame indices -> the rows of a stage-02 file that hold them (the same indices for a file
+    of every frame); a frame the file does not hold is a one-line error."""
+    held, frames = held_frames(features), np.asarray(frames, np.int64)
+    rows = np.searchsorted(held, frames).clip(max=len(held) - 1)
+    if not np.array_equal(held[rows], frames):
+        raise DVKError(f"{path} holds only each episode's first {int(features['first_frames'])} frames "
+                       f"(02 --first-frames), not frame {int(frames[held[rows] != frames][0])}; re-extract "
+                       f"every frame (02 without --first-frames) or ask for those frames only")
+    return rows
+
+
+def rows_to_frames(states, features) -> torch.Tensor:
+    """R x D states of a stage-02 file's rows -> T x D, one per demo frame. A file of every frame as it
+    is; from 02 --first-frames N each frame gets the state of its episode's frame min(t, N - 1), which
+    04 accepts only under --first-frame only with --first-frame-jitter <= N: the rows it reads are
+    then all real, the copies are never read."""
+    n = int(features.get("first_frames", 0))
+    if not n:
+        return states
+    starts = np.asarray(features["episode_starts"])
+    length = np.diff(starts)
+    offset = np.arange(int(starts[-1])) - np.repeat(starts[:-1], length)                # T: t - its start
+    first_row = np.concatenate([[0], np.cumsum(np.minimum(length, n))[:-1]])            # E: its first row
+    return states[torch.as_tensor(np.repeat(first_row, length) + np.minimum(offset, n - 1))]   # T x D
+
+
 def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.Tensor:
     """T x 9 proprio -> T x (9 + (K-1) c): each frame's proprio s_t and the change of its columns
     `cols` over the last K - 1 steps inside its episode, s_t - s_(t-j) for j = 1..K-1 (a frame

@@ -85,7 +85,7 @@ class FirstFrameProbe:
         for c, folder in enumerate(folders):
             f = C.load_npz(features / f"{folder}.npz", "02_extract_features.py", require=("keys", "episode_starts"))
             rows = probed_frames(f["episode_starts"])                                  # frames 0-9 of every demo
-            kp.append(C.keypoints_from_keys(f["keys"][rows], refs).flatten(1).numpy())   # E*10 x 2m
+            kp.append(C.keypoints_from_keys(f["keys"][C.feature_rows(f, rows)], refs).flatten(1).numpy())   # E*10 x 2m
             pose.append(C.object_state(C.load_demos(demos, folder)["object_pose"][rows], folder, [folder])[:, :4].numpy())
             labels.append(np.full(len(rows), c))
         self.folders, self.camera, self.image_size = list(folders), str(f["camera"]), int(f["demo_image_size"])

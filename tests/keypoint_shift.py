@@ -85,7 +85,7 @@ def main():
     for name in args.objects:
         folder = C.folder_name(name)
         f = C.load_npz(args.features / f"{folder}.npz", "02_extract_features.py", require=("keys", "episode_starts"))
-        first = f["keys"][f["episode_starts"][:-1]]                       # E x P x D: every demo's frame 0
+        first = f["keys"][C.feature_rows(f, f["episode_starts"][:-1])]    # E x P x D: every demo's frame 0
         trained = (soft_keypoints(first, refs, args.soft) if args.soft else
                    C.keypoints_from_keys(first, refs).flatten(1).numpy())  # E x 2m
         if args.soft:                                                      # its own spread: no policy was trained on it
@@ -122,7 +122,7 @@ def main():
               f"that demo's nearest neighbour in {int((a[:, 2] > a[:, 3]).sum())} of {len(a)}")
         print(f"   references whose best patch leads the second by < 0.01 cosine at a demo's first frame: median "
               f"{np.median((margin < 0.01).sum(1)):.0f} of {m} (< 0.02: {np.median((margin < 0.02).sum(1)):.0f})")
-        later = {j: C.keypoints_from_keys(f["keys"][f["episode_starts"][:args.n] + j], refs).flatten(1).numpy()
+        later = {j: C.keypoints_from_keys(f["keys"][C.feature_rows(f, f["episode_starts"][:args.n] + j)], refs).flatten(1).numpy()
                  for j in (1, 2, 4, 8)}                                   # the same demos j steps on (stage 02)
         flips = {j: np.median((np.abs(k - trained[:args.n]).reshape(len(k), m, 2).max(2) > 1e-6).sum(1))
                  for j, k in later.items()}

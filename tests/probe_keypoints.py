@@ -150,6 +150,7 @@ def main():
         else:
             f = C.load_npz(args.features / f"{folder}.npz", "02_extract_features.py", require=("keys", "saliency"))
             keys, sal = f["keys"], f["saliency"]
+            C.feature_rows(f, np.arange(int(f["episode_starts"][-1])))    # every frame (not 02 --first-frames)
         probed[name] = demo, keys, sal
     for name, (demo, keys, _) in probed.items() if args.grasp else ():
         err, mean_err = probe_grasp(keys, demo, refs)

@@ -548,3 +548,20 @@ def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     out = run("tests/compare_arms.py", base, arm, "--seeds", 1, 2).stdout          # seed 1 alone: both ran it
     assert "8/10 = 80%" in out and "4/10 = 40%" in out and "(seeds 1)" in out, out
     assert "share no seed" in user_error("tests/compare_arms.py", base, arm, "--seeds", 2)
+
+
+def test_first_frames_rows_map_to_the_demo_frames():
+    """A stage-02 file of each episode's first N frames (02 --first-frames): held_frames names its rows'
+    demo frames, feature_rows finds them (a frame not held is a one-line error), and rows_to_frames
+    gives every demo frame the row of its episode's frame min(t, N - 1): planted episodes of 4, 2 and 5."""
+    starts = np.array([0, 4, 6, 11])
+    part = dict(episode_starts=starts, first_frames=np.int64(3))
+    assert C.held_frames(part).tolist() == [0, 1, 2, 4, 5, 6, 7, 8]
+    assert C.held_frames(dict(episode_starts=starts)).tolist() == list(range(11))
+    assert C.feature_rows(part, [4, 8, 0]).tolist() == [3, 7, 0]
+    with pytest.raises(C.DVKError, match="not frame 3"):
+        C.feature_rows(part, [2, 3])
+    rows = torch.arange(8.0)[:, None] * 10                                         # R x 1: row r holds 10 r
+    got = C.rows_to_frames(rows, part).flatten().tolist()                          # T
+    assert got == [0, 10, 20, 20, 30, 40, 50, 60, 70, 70, 70]
+    assert C.rows_to_frames(rows, dict(episode_starts=starts)) is rows

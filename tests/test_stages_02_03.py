@@ -306,3 +306,46 @@ def test_first_frames_bag_holds_each_episodes_first_frames(chain, tmp_path):
     refs = np.load(out)
     episodes = sum(len(np.load(chain["features"] / f"{C.folder_name(n)}.npz")["episode_starts"]) - 1 for n in TINY)
     assert int(refs["first_frames"]) == 3 and int(refs["frames"]) == 3 * episodes and refs["reference_features"].shape == (4, 384)
+
+
+def test_first_frames_features_feed_the_still_input(chain, tmp_path):
+    """02 --first-frames 3 computes each episode's first 3 frames only (the still input's): the same keys
+    as the chain's every-frame file at those frames; 03 --first-frames 3 clusters them, 04 --first-frame
+    only --first-frame-jitter 3 trains on them (its rows are the every-frame file's keypoints of those
+    frames) and runs its check closed loop; any use that would read a frame not computed is one line."""
+    demos, f3 = chain["demos"], tmp_path / "f3"
+    run_script("02_extract_features.py", "--preset", "tiny", "--demos", demos, "--out", f3, "--first-frames", 3)
+    for name in TINY:
+        folder = C.folder_name(name)
+        part, full = (C.load_npz(d / f"{folder}.npz", "02") for d in (f3, chain["features"]))
+        starts = full["episode_starts"]
+        rows = np.concatenate([np.arange(s, s + 3) for s in starts[:-1]])            # every episode is longer
+        assert int(part["first_frames"]) == 3 and int(part["frames"]) == int(full["frames"]) == starts[-1]
+        assert np.array_equal(C.held_frames(part), rows) and len(part["keys"]) == len(rows) < len(full["keys"]) / 5
+        a, b = (torch.from_numpy(k).float() for k in (part["keys"], full["keys"][rows]))
+        assert float(torch.nn.functional.cosine_similarity(a, b, dim=-1).min()) > 0.999
+    refs = f3 / "references.npz"
+    run_script("03_cluster_references.py", "--preset", "tiny", "--features", f3, "--demos", demos, "--out", refs,
+               "--first-frames", 3)
+    assert int(C.load_npz(refs, "03")["frames"]) == sum(len(C.load_npz(f3 / f"{C.folder_name(n)}.npz", "02")["keys"])
+                                                         for n in TINY)
+    three = ["--preset", "tiny", "--features", f3, "--demos", demos, "--out", tmp_path / "r.npz"]
+    assert "--first-frames" in user_error("03_cluster_references.py", *three)                # the bag: every k-th frame
+    assert "not frame 3" in user_error("03_cluster_references.py", *three, "--first-frames", 4)
+    common = ["--preset", "tiny", "--demos", demos, "--features", f3, "--references", refs, "--runs", tmp_path]
+    run_script("04_train_bc.py", *common, "--first-frame", "only", "--first-frame-jitter", 3, "--name", "still")
+    _, meta = C.load_policy(tmp_path / "still" / "policy.pt", "04")
+    assert meta["spec"]["first_frame_jitter"] == 3 and meta["selection"]["lifts"]       # checked closed loop
+    folder = C.folder_name("Mug D")
+    part, full = (dict(np.load(d / f"{folder}.npz")) for d in (f3, chain["features"]))
+    K = C.rows_to_frames(C.vit_state_offline("dvk", part, meta["references"].numpy()), part)       # T x 2m
+    K_full = C.vit_state_offline("dvk", full, meta["references"].numpy())                          # T x 2m
+    starts = full["episode_starts"]
+    assert len(K) == starts[-1]
+    held = C.held_frames(part)
+    assert (K[held] == K_full[held]).float().mean() > 0.99                        # near-ties may flip, no more
+    assert torch.equal(K[starts[1] + 10], K[starts[1] + 2])                         # later frames: never read
+    for bad in (["--first-frame", "beside"], ["--first-frame", "only", "--first-frame-jitter", 4], []):
+        line = user_error("04_train_bc.py", *common, *bad, "--name", "bad")
+        assert "--first-frames" in line and "--first-frame only" in line
+    assert not (tmp_path / "bad").exists()
