@@ -24,7 +24,7 @@ Reads demos/<folder>.npz (stage 01) or a robomimic HDF5 file (--demos x.hdf5). W
 With --first-frames N only each episode's first N frames are computed (common.held_frames): the
 arrays hold those R rows, in order, and first_frames = N is recorded. That is all that 04's still
 input (--first-frame only, --first-frame-jitter <= N) and 03 --first-frames read, at 1/15 of the
-cost (a `cpu` demo has about 80 frames): what makes a 448 px ViT input affordable here.
+cost (a `cpu` demo has about 77 frames): what makes a 448 px ViT input affordable here.
 bf16 is the default on CPUs with AVX-512: its keys agree with fp32 at cosine >= 0.9998 (measured
 minimum; the tests require > 0.999) and it runs 2.5-2.8x faster (README, "Stage 02"). An AVX2-only
 CPU has no native bf16 and defaults to fp32 (common.NATIVE_BF16). The run ends with the measured frames/s.

@@ -205,6 +205,9 @@ def visual_state(name, folder, demo, args, refs, resize, train_folders):
                          f"re-extract every frame")
     args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
     state = C.vit_state_offline(args.encoder, feat, refs["reference_features"])   # R x D: the file's rows
+    if len(state) != len(C.held_frames(feat)):
+        raise C.DVKError(f"{args.features / folder}.npz holds {len(state)} rows for {len(C.held_frames(feat))} frames; "
+                         f"rerun {C.command('02_extract_features.py', args.preset, [name], demos=args.demos, out=args.features, force=True)}")
     return C.rows_to_frames(state, feat)                                          # T x D
 
 
