@@ -3356,10 +3356,11 @@ class LivePolicy:
             fresh = [j for j, i in enumerate(slots) if self.first[i] is None]
             if fresh:                                                             # F x D, F x m x 2
                 o, k = self.vit(np.stack([image_from_obs(obs_list[j]) for j in fresh]))
-                for r, j in enumerate(fresh):
-                    self.first[slots[j]] = (o[r].clone(), k[r].clone())
+                for r, j in enumerate(fresh):                                     # [CLS]: no keypoints
+                    self.first[slots[j]] = (o[r].clone(), None if k is None else k[r].clone())
             obs = torch.stack([self.first[i][0] for i in slots])                  # B x D
-            kp = torch.stack([self.first[i][1] for i in slots])                   # B x m x 2
+            kp = (None if self.first[slots[0]][1] is None                         # B x m x 2
+                  else torch.stack([self.first[i][1] for i in slots]))
         elif self.vit is not None:
             images = np.stack([image_from_obs(o) for o in obs_list])             # B x H x W x 3
             obs, kp = self.vit(images)                                            # B x D, B x m x 2

@@ -301,6 +301,41 @@ def test_first_frame_state_is_the_same_live_and_offline(chain, mode):
         assert np.array_equal(np.stack(keypoints).reshape(len(idx), -1), K[[starts[1]] * len(idx)].numpy())
 
 
+def test_cls_first_frame_only_acts_live_as_offline(chain):
+    """[CLS]-MLP with --first-frame only (the still input of the same ViT's global token, no
+    keypoints): 05's LivePolicy runs the ViT on each rollout's first frame alone and then acts, frame
+    by frame, as the MLP does on 04's offline rows (the first frame's [CLS] from stage 02)."""
+    demos, feats = chain["demos"], chain["features"]
+    _, meta = C.load_policy(chain["runs"] / "inter_dvk-mlp_s0" / "policy.pt", "04")
+    meta = {**meta, "encoder": "cls", "method": "cls-mlp", "references": torch.zeros(0, 384)}
+    folder = C.folder_name("Mug D")
+    demo = np.load(demos / f"{folder}.npz")
+    starts = demo["episode_starts"]
+    X = C.with_first_frame(C.vit_state_offline("cls", dict(np.load(feats / f"{folder}.npz")), None),
+                           starts, "only")                                                         # T x 384
+    spec = dict(encoder="cls", head="mlp", hidden=[32], grip="mse", chunk=1, history=1, first_frame="only",
+                state_dim=int(X.shape[1]))
+    torch.manual_seed(0)
+    model = C.BCPolicy(spec).eval()
+    policy = C.make_live_policy(model, meta)
+    frames_seen, vit = [], policy.vit
+    policy.vit = lambda images: (frames_seen.append(len(images)), vit(images))[1]
+    policy.reset(0, None, 0.0)
+    idx = np.arange(starts[1], starts[2], 6)
+    live = []
+    for i in idx:
+        obs = {f"{C.CAMERA_NAME}_image": demo["images"][i][::-1], "robot0_eef_pos": demo["proprio"][i, :3],
+               "robot0_eef_quat": demo["proprio"][i, 3:7], "robot0_gripper_qpos": demo["proprio"][i, 7:]}
+        a, kp = policy.act([obs], [0])
+        assert kp is None                                                       # [CLS] has no keypoints
+        live.append(a[0])
+    with torch.inference_mode():
+        offline = model.act(X[idx], torch.as_tensor(demo["proprio"][idx], dtype=torch.float32))[0].clamp(-1, 1)
+        offline[:, 3] = offline[:, 3].round()
+    assert sum(frames_seen) == 1
+    assert np.abs(np.stack(live) - offline.numpy()).max() < 1e-3       # [CLS] saved as float16 by stage 02
+
+
 def test_segmentation_names_what_lies_under_known_points():
     """A scene where the answer is known: world points projected into the policy camera (at the
     start: the mug's centre, the arm's base link, a table point; after the hand came down: a
