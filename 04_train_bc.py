@@ -100,31 +100,7 @@ def parse_args():
     p.add_argument("--encoder", choices=list(C.ENCODERS), default="dvk", help="visual state: dvk (keypoints K(I)), dvk_sub (K(I) between patch centres), "
                    "cls / cls_gem (Table III), scratch (ResNet-18 + spatial softmax), sl/dino/r3m/mvp/vc1/soup (pretrained)")
     p.add_argument("--head", choices=list(C.HEADS), default="mlp", help="policy head: mlp (eq. 3) or rnn (LSTM + GMM)")
-    p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
-                   "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
-    p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
-                   "temporally ensembled in the loop); 1 = one action (the paper's)")
-    p.add_argument("--history", type=int, default=1, help="MLP: also the change of --history-of over the last K - 1 "
-                   "steps (s_t - s_(t-j), j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
-    p.add_argument("--history-of", choices=list(C.HISTORY_OF), default="gripper", help="--history of the gripper's "
-                   "two joints (whether they still close) or of the whole proprio (shows the arm's last action too)")
-    p.add_argument("--first-frame", nargs="?", const="beside", choices=C.FIRST_FRAME, help="the visual state of the "
-                   "episode's first frame (the object seen before the arm comes near; it does not move until grasped): "
-                   "beside the current frame's (the flag alone) or 'only' in its place (the ViT then runs once per "
-                   "rollout); for the frozen-ViT states (dvk, dvk_sub, cls, cls_gem)")
-    p.add_argument("--first-frame-jitter", type=int, default=1, help="with --first-frame, training only: each "
-                   "row's first frame is drawn from its episode's first N frames (the object still, the keypoints' "
-                   "flicker real; common.jittered_first_frames); default 1: frame 0")
-    p.add_argument("--keypoint-swap", type=float, default=0.0, help="DVK, training only: each keypoint of a "
-                   "training row is, with this probability, swapped for the same reference's keypoint in another "
-                   "row of the batch (common.swap_keypoints; default 0: the paper's plain BC)")
-    p.add_argument("--keypoint-noise", type=float, default=0.0, help="DVK, training only: the std of a Gaussian "
-                   "added to every keypoint coordinate of a training row (image units: a patch is 2/grid wide; "
-                   "common.augment_keypoints; default 0)")
-    p.add_argument("--std-floor", type=float, default=0.0, help="DVK: standardise each keypoint coordinate by "
-                   "max(its std, this) (image units; 0.125 = one patch of a 16 x 16 grid; default 0: its std)")
-    p.add_argument("--visual-bottleneck", type=int, default=0, help="MLP on a frozen-ViT state: pass the visual "
-                   "state through a 256-wide MLP to this many numbers before the head (default 0: the paper's, none)")
+    C.add_recipe_args(p)                              # --grip, --chunk, --history, --first-frame, ...
     p.add_argument("--weights", help="pretrained encoders: local weight file (default $DVK_CACHE/<published name>)")
     p.add_argument("--hidden", type=int, nargs="+", help="override the MLP's hidden widths (preset: 1024 1024)")
     p.add_argument("--demos-per-object", type=int, help="train on each object's first N demos only (default: all)")
@@ -170,51 +146,11 @@ def load_references(path: Path, args) -> dict:
     return refs
 
 
-def visual_state(name, folder, demo, args, refs, resize, train_folders):
-    """The visual part of the dataset for one object: the frozen-ViT state from stage 02's saved
-    features (dvk: K(I), cls, cls_gem; never the ViT again), the demo images resized for an
-    image encoder (T x 84 x 84 x 3 uint8), or state-mlp's object pose state (T x (4 + n_train))."""
-    if args.encoder in C.PRIVILEGED_STATES:
-        if "object_pose" not in demo:
-            raise C.DVKError(f"{args.demos / folder}.npz has no per-frame object_pose (collected before state-mlp "
-                             f"existed); recollect it: python 01_collect_demos.py --objects \"{name}\" --force")
-        return C.object_state(demo["object_pose"], folder, train_folders)          # T x (4 + n)
-    if resize:
-        return C.resize_images(demo["images"], resize)                           # T x S x S x 3
-    feat = C.load_npz(args.features / f"{folder}.npz", C.command("02_extract_features.py", args.preset, [name],
-                                                                  out=args.features),
-                      require=("keys", "backbone", "image_size", "grid", "frames"))
-    made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
-    if args.encoder not in C.KEYPOINT_STATES and "features" not in refs:    # [CLS]: no references; the
-        refs.update(backbone=made[0], image_size=made[1], grid=made[2],        # first object's features
-                    features=f"{args.features / folder}.npz")                 # name the ViT for all
-    want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
-    if made != want:                               # [CLS] has no references: only re-extracting applies
-        redo = "re-extract or re-cluster" if args.encoder in C.KEYPOINT_STATES else "re-extract"
-        raise C.DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
-                         f"({made[2]}x{made[2]} grid) but {refs.get('features', args.references)} comes from "
-                         f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); {redo} so they agree")
-    if len(demo["actions"]) != int(feat["frames"]) or C.recorded_camera(feat) != C.camera_view(demo):
-        redo = C.command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
-        raise C.DVKError(f"{folder}: {len(demo['actions'])} demo frames ({C.camera_view(demo)} camera) but "
-                         f"{int(feat['frames'])} feature frames ({C.recorded_camera(feat)} camera); rerun {redo}")
-    held = int(feat.get("first_frames", 0))              # 02 --first-frames N: each episode's first N only
-    if held and (args.first_frame != "only" or args.first_frame_jitter > held):
-        raise C.DVKError(f"{args.features / folder}.npz holds each episode's first {held} frames only (02 --first-frames); "
-                         f"train the still input on them (--first-frame only, --first-frame-jitter <= {held}) or "
-                         f"re-extract every frame")
-    args.vit_dtype = str(feat.get("dtype", "bf16"))      # the live ViT must compute in the same dtype
-    state = C.vit_state_offline(args.encoder, feat, refs["reference_features"])   # R x D: the file's rows
-    if len(state) != len(C.held_frames(feat)):
-        raise C.DVKError(f"{args.features / folder}.npz holds {len(state)} rows for {len(C.held_frames(feat))} frames; "
-                         f"rerun {C.command('02_extract_features.py', args.preset, [name], demos=args.demos, out=args.features, force=True)}")
-    return C.rows_to_frames(state, feat)                                          # T x D
-
-
 def build_dataset(names, args, refs, resize):
     """obs (T x D states or T x S x S x 3 images), proprio T x 9, actions T x 4 and the episode
-    bounds (E + 1 offsets) over all training objects' demos."""
-    obs, proprio, actions, starts, cam = [], [], [], [0], set()
+    bounds (E + 1 offsets) over all training objects' demos; their camera (size, view) and the dtype
+    stage 02 computed the ViT in (bf16 without a ViT state)."""
+    obs, proprio, actions, starts, cam, dtypes = [], [], [], [0], set(), set()
     for name in names:
         folder = C.folder_name(name)
         demo = C.load_demos(args.demos, name, args.preset)                        # npz or robomimic HDF5
@@ -223,7 +159,9 @@ def build_dataset(names, args, refs, resize):
         if not 0 < n_demos < len(bounds):
             raise C.DVKError(f"--demos-per-object {n_demos}: {args.demos / folder} holds {len(bounds) - 1} demos")
         T = int(bounds[n_demos])                                                  # the first n_demos episodes
-        obs.append(visual_state(name, folder, demo, args, refs, resize, [C.folder_name(n) for n in names])[:T])
+        state, vit_dtype = C.bc_visual_state(name, demo, args, refs, resize, [C.folder_name(n) for n in names])
+        obs.append(state[:T])                                                     # T x D (or T x S x S x 3)
+        dtypes.add(vit_dtype or "bf16")
         proprio.append(torch.as_tensor(demo["proprio"][:T], dtype=torch.float32))   # T x 9
         actions.append(torch.as_tensor(demo["actions"][:T], dtype=torch.float32))   # T x 4
         starts += [starts[-1] + int(t) for t in bounds[1:n_demos + 1]]
@@ -233,7 +171,9 @@ def build_dataset(names, args, refs, resize):
     X = torch.cat(obs)
     if not X.dtype == torch.uint8 and not torch.isfinite(X).all():
         raise C.DVKError("the visual states contain NaN/inf; re-extract the features with 02_extract_features.py --force")
-    return X, torch.cat(proprio), torch.cat(actions), np.array(starts), cam.pop()
+    if len(dtypes) != 1:                                  # the live ViT computes in one dtype for all
+        raise C.DVKError(f"the features were extracted in different dtypes {sorted(dtypes)}; re-extract them with one --dtype")
+    return X, torch.cat(proprio), torch.cat(actions), np.array(starts), cam.pop(), dtypes.pop()
 
 
 def minibatch_index(starts, batch, seq_len, gen) -> torch.Tensor:
@@ -304,29 +244,16 @@ def train(args, budget):
     name = args.name or f"{args.benchmark}{args.fold if args.benchmark == 'intra' else ''}_{method}_s{args.seed}"
     C.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
-    if args.first_frame and args.encoder not in C.VIT_STATES:
-        raise C.DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
-                         f"not {args.encoder}'s; drop it")
-    jitter = C.first_frame_jitter(args.first_frame, args.head, args.first_frame_jitter)
-    augment = C.keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
-    bottleneck = C.visual_bottleneck(args.encoder, args.head, args.visual_bottleneck)
-    floor = C.std_floor(args.encoder, args.std_floor)
+    recipe, jitter, augment = C.recipe_spec(args)          # the recipe flags, checked against encoder x head
 
     # 2. the policy pi(s, z): encoder + head (pretrained trunks load their weights here)
-    spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights,
-                grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
-                **({"first_frame": args.first_frame} if args.first_frame else {}),
-                **jitter, **augment, **bottleneck, **floor,       # jitter, augment: a record, 05 ignores them
+    spec = dict(encoder=args.encoder, head=args.head, hidden=list(cfg["hidden"]), weights=args.weights, **recipe,
                 **{k: cfg[k] for k in ("rnn_hidden", "rnn_layers", "gmm_modes", "seq_len") if k in cfg})
     resize = C.ImageEncoder.RESIZE.get(args.encoder) if image else None
     # 3. dataset D_E: visual state (saved features, no ViT) or images, + proprio -> actions
-    X, S, Y, starts, (camera_size, camera) = build_dataset(names, args, refs, resize)
+    X, S, Y, starts, (camera_size, camera), vit_dtype = build_dataset(names, args, refs, resize)
     run_dir = C.ensure_writable_dir(args.runs / name)          # after the inputs are checked: no empty run folder
     Y = C.chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
-    if args.history < 1 or args.chunk < 1:
-        raise C.DVKError(f"--history and --chunk count steps: at least 1 (got {args.history}, {args.chunk})")
-    if args.history > 1 and args.head != "mlp":
-        raise C.DVKError("--history is for the MLP head (the RNN keeps its own memory)")
     S = C.with_history(S, starts, args.history, C.HISTORY_OF[args.history_of])     # T x (9 + (K-1) c)
     X_frames = X                                                                   # T x D: each frame's own
     if args.first_frame:                                                           # T x 2D, or T x D ('only')
@@ -342,7 +269,7 @@ def train(args, budget):
                 references=torch.as_tensor(refs["reference_features"]),
                 references_digest=C.references_digest(refs["reference_features"]), M=M, m=m,
                 backbone=str(refs["backbone"]), vit_image_size=int(refs["image_size"]), grid=int(refs["grid"]),
-                vit_dtype=getattr(args, "vit_dtype", "bf16"), matmul_dtype=args.matmul_dtype, camera_image_size=camera_size, camera=camera, train_objects=[C.folder_name(n) for n in names],
+                vit_dtype=vit_dtype, matmul_dtype=args.matmul_dtype, camera_image_size=camera_size, camera=camera, train_objects=[C.folder_name(n) for n in names],
                 benchmark=args.benchmark, fold=args.fold, seed=args.seed, preset=args.preset,
                 config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()})
 

@@ -3091,6 +3091,50 @@ def rows_to_frames(states, features) -> torch.Tensor:
     return states[torch.as_tensor(np.repeat(first_row, length) + np.minimum(offset, n - 1))]   # T x D
 
 
+def bc_visual_state(name: str, demo, args, refs: dict, resize, train_folders) -> tuple:
+    """The visual part of the dataset for one object: the frozen-ViT state from stage 02's saved
+    features (dvk: K(I), cls, cls_gem; never the ViT again), the demo images resized for an
+    image encoder (T x 84 x 84 x 3 uint8), or state-mlp's object pose state (T x (4 + n_train)); and the
+    dtype stage 02 computed in (the live ViT must use the same), None without one. `args`: 04's
+    (encoder, demos, features, references, preset, first_frame, first_frame_jitter). Every mismatch
+    between the demos, the features and the references is one line that names the stage to rerun."""
+    folder = folder_name(name)
+    if args.encoder in PRIVILEGED_STATES:
+        if "object_pose" not in demo:
+            raise DVKError(f"{args.demos / folder}.npz has no per-frame object_pose (collected before state-mlp "
+                           f"existed); recollect it: python 01_collect_demos.py --objects \"{name}\" --force")
+        return object_state(demo["object_pose"], folder, train_folders), None       # T x (4 + n)
+    if resize:
+        return resize_images(demo["images"], resize), None                       # T x S x S x 3
+    feat = load_npz(args.features / f"{folder}.npz", command("02_extract_features.py", args.preset, [name],
+                                                             out=args.features),
+                    require=("keys", "backbone", "image_size", "grid", "frames"))
+    made = (str(feat["backbone"]), int(feat["image_size"]), int(feat["grid"]))
+    if args.encoder not in KEYPOINT_STATES and "features" not in refs:    # [CLS]: no references; the
+        refs.update(backbone=made[0], image_size=made[1], grid=made[2],        # first object's features
+                    features=f"{args.features / folder}.npz")                 # name the ViT for all
+    want = (str(refs["backbone"]), int(refs["image_size"]), int(refs["grid"]))
+    if made != want:                               # [CLS] has no references: only re-extracting applies
+        redo = "re-extract or re-cluster" if args.encoder in KEYPOINT_STATES else "re-extract"
+        raise DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
+                       f"({made[2]}x{made[2]} grid) but {refs.get('features', args.references)} comes from "
+                       f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); {redo} so they agree")
+    if len(demo["actions"]) != int(feat["frames"]) or recorded_camera(feat) != camera_view(demo):
+        redo = command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
+        raise DVKError(f"{folder}: {len(demo['actions'])} demo frames ({camera_view(demo)} camera) but "
+                       f"{int(feat['frames'])} feature frames ({recorded_camera(feat)} camera); rerun {redo}")
+    held = int(feat.get("first_frames", 0))              # 02 --first-frames N: each episode's first N only
+    if held and (args.first_frame != "only" or args.first_frame_jitter > held):
+        raise DVKError(f"{args.features / folder}.npz holds each episode's first {held} frames only (02 --first-frames); "
+                       f"train the still input on them (--first-frame only, --first-frame-jitter <= {held}) or "
+                       f"re-extract every frame")
+    state = vit_state_offline(args.encoder, feat, refs["reference_features"])   # R x D: the file's rows
+    if len(state) != len(held_frames(feat)):
+        raise DVKError(f"{args.features / folder}.npz holds {len(state)} rows for {len(held_frames(feat))} frames; "
+                       f"rerun {command('02_extract_features.py', args.preset, [name], demos=args.demos, out=args.features, force=True)}")
+    return rows_to_frames(state, feat), str(feat.get("dtype", "bf16"))           # T x D
+
+
 def with_history(proprio, starts, K: int, cols=HISTORY_OF["gripper"]) -> torch.Tensor:
     """T x 9 proprio -> T x (9 + (K-1) c): each frame's proprio s_t and the change of its columns
     `cols` over the last K - 1 steps inside its episode, s_t - s_(t-j) for j = 1..K-1 (a frame
@@ -3210,6 +3254,57 @@ def std_floor(encoder: str, floor: float) -> dict:
         raise DVKError(f"--std-floor F (0 < F < 2, image units) is for the keypoint states (dvk, dvk_sub), "
                        f"not {encoder} with F = {floor}; drop it")
     return {"std_floor": floor} if floor else {}
+
+
+def add_recipe_args(p) -> None:
+    """04's behaviour-cloning recipe flags (README "BC's upper bound, the recipe ..."); each is
+    checked where 04 builds its spec (first_frame_jitter, keypoint_augmentation, visual_bottleneck,
+    std_floor above), and the defaults are the paper's plain MSE MLP."""
+    p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
+                   "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
+    p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
+                   "temporally ensembled in the loop); 1 = one action (the paper's)")
+    p.add_argument("--history", type=int, default=1, help="MLP: also the change of --history-of over the last K - 1 "
+                   "steps (s_t - s_(t-j), j < K; 2 adds the velocity); 1 = the current frame only (the paper's)")
+    p.add_argument("--history-of", choices=list(HISTORY_OF), default="gripper", help="--history of the gripper's "
+                   "two joints (whether they still close) or of the whole proprio (shows the arm's last action too)")
+    p.add_argument("--first-frame", nargs="?", const="beside", choices=FIRST_FRAME, help="the visual state of the "
+                   "episode's first frame (the object seen before the arm comes near; it does not move until grasped): "
+                   "beside the current frame's (the flag alone) or 'only' in its place (the ViT then runs once per "
+                   "rollout); for the frozen-ViT states (dvk, dvk_sub, cls, cls_gem)")
+    p.add_argument("--first-frame-jitter", type=int, default=1, help="with --first-frame, training only: each "
+                   "row's first frame is drawn from its episode's first N frames (the object still, the keypoints' "
+                   "flicker real; common.jittered_first_frames); default 1: frame 0")
+    p.add_argument("--keypoint-swap", type=float, default=0.0, help="DVK, training only: each keypoint of a "
+                   "training row is, with this probability, swapped for the same reference's keypoint in another "
+                   "row of the batch (common.swap_keypoints; default 0: the paper's plain BC)")
+    p.add_argument("--keypoint-noise", type=float, default=0.0, help="DVK, training only: the std of a Gaussian "
+                   "added to every keypoint coordinate of a training row (image units: a patch is 2/grid wide; "
+                   "common.augment_keypoints; default 0)")
+    p.add_argument("--std-floor", type=float, default=0.0, help="DVK: standardise each keypoint coordinate by "
+                   "max(its std, this) (image units; 0.125 = one patch of a 16 x 16 grid; default 0: its std)")
+    p.add_argument("--visual-bottleneck", type=int, default=0, help="MLP on a frozen-ViT state: pass the visual "
+                   "state through a 256-wide MLP to this many numbers before the head (default 0: the paper's, none)")
+
+
+def recipe_spec(args) -> tuple[dict, dict, dict]:
+    """04's recipe flags (add_recipe_args), checked against its --encoder and --head before any data is
+    read: (the policy spec's recipe entries, the first-frame jitter, the keypoint augmentation). The
+    last two are training-only and also recorded in the spec (05 ignores them)."""
+    if args.first_frame and args.encoder not in VIT_STATES:
+        raise DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
+                       f"not {args.encoder}'s; drop it")
+    if args.history < 1 or args.chunk < 1:
+        raise DVKError(f"--history and --chunk count steps: at least 1 (got {args.history}, {args.chunk})")
+    if args.history > 1 and args.head != "mlp":
+        raise DVKError("--history is for the MLP head (the RNN keeps its own memory)")
+    jitter = first_frame_jitter(args.first_frame, args.head, args.first_frame_jitter)
+    augment = keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
+    spec = dict(grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
+                **({"first_frame": args.first_frame} if args.first_frame else {}), **jitter, **augment,
+                **visual_bottleneck(args.encoder, args.head, args.visual_bottleneck),
+                **std_floor(args.encoder, args.std_floor))
+    return spec, jitter, augment
 
 
 def augment_keypoints(x, gen, keypoint_swap: float = 0.0, keypoint_noise: float = 0.0) -> torch.Tensor:

@@ -1,5 +1,7 @@
 """Where a trained policy fails: per yaw, the expert's plan (pinch kind, its rank, a turn first) beside
-the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point).
+the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point, split into the
+table plane and height; a rollout that never closes gives its nearest approach instead: whether the hand
+got there and did not close, or never got there).
 
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" --yaw-noise 19
@@ -54,6 +56,17 @@ def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
         if env._check_success():
             return True, np.array(eef), np.array(grip)
     return False, np.array(eef), np.array(grip)
+
+
+def hand_to_target(eef, target, close) -> str:
+    """Where the hand was against the expert's grasp point: at the close, or (never closed) at its nearest.
+
+    Splits the miss into the table plane (xy: the approach aimed wrong) and height (z: above the point,
+    the descent stopped short or the close came early; the expert closes within 4 mm of its point)."""
+    step = close if close is not None else int(np.argmin(np.linalg.norm(eef - target, axis=1)))
+    d = eef[step] - target                                        # 3: hand - grasp point (m)
+    where = f"{1000 * np.linalg.norm(d):.0f} mm from the expert's point (xy {1000 * np.linalg.norm(d[:2]):.0f}, z {1000 * d[2]:+.0f})"
+    return f", {where}" if close is not None else f"; nearest at step {step}, {where}"
 
 
 class MisreadPose:
@@ -164,9 +177,9 @@ def main():
             ok, eef, grip = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
             lifted.setdefault(name, []).append(ok)
             close = int(np.argmax(grip > 0.5)) if (grip > 0.5).any() else None
-            miss = ("never closed" if close is None else
-                    f"closed at step {close}, {1000 * np.linalg.norm(eef[close] - target):.0f} mm from the expert's point"
-                    if target is not None else f"closed at step {close}")
+            miss = f"closed at step {close}" if close is not None else "never closed"
+            if target is not None:
+                miss += hand_to_target(eef, target, close)
             misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off"
                        + (f", as {C.display_name(read_as[2])}" if probe else "") + ")" if misread_any else "")
             print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)
