@@ -1,6 +1,6 @@
 """Where a trained policy fails: per yaw, the expert's plan (pinch kind, its rank, a turn first) beside
-the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point, split into the
-table plane and height; a rollout that never closes gives its nearest approach instead: whether the hand
+the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point, split into x,
+y (the closing axis) and z; a rollout that never closes gives its nearest approach instead: whether the hand
 got there and did not close, or never got there).
 
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
@@ -61,11 +61,13 @@ def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
 def hand_to_target(eef, target, close) -> str:
     """Where the hand was against the expert's grasp point: at the close, or (never closed) at its nearest.
 
-    Splits the miss into the table plane (xy: the approach aimed wrong) and height (z: above the point,
-    the descent stopped short or the close came early; the expert closes within 4 mm of its point)."""
+    Splits the miss into x (along the pads' width: on a rim or a handle the pinch slides along the wall
+    and still holds), y (the closing axis: the fingers close along world y, the gripper cannot turn; off
+    by more than about half the opening, one finger lands on the wall) and z (+: above the point, the
+    descent stopped short or the close came early; the expert closes within 4 mm of its point)."""
     step = close if close is not None else int(np.argmin(np.linalg.norm(eef - target, axis=1)))
-    d = eef[step] - target                                        # 3: hand - grasp point (m)
-    where = f"{1000 * np.linalg.norm(d):.0f} mm from the expert's point (xy {1000 * np.linalg.norm(d[:2]):.0f}, z {1000 * d[2]:+.0f})"
+    d = 1000 * (eef[step] - target)                              # 3: hand - grasp point (mm)
+    where = f"{np.linalg.norm(d):.0f} mm from the expert's point (x {d[0]:+.0f}, y {d[1]:+.0f}, z {d[2]:+.0f})"
     return f", {where}" if close is not None else f"; nearest at step {step}, {where}"
 
 

@@ -544,14 +544,15 @@ def test_diagnosis_placements_at_the_demos_and_at_the_centre(tiny_demos):
     assert all(xy == (0.0, 0.0) for _, xy in centre)
 
 
-def test_diagnosis_splits_the_miss_into_plane_and_height():
+def test_diagnosis_splits_the_miss_along_the_closing_axis():
     """diagnose_rollouts.hand_to_target on a planted hand path: at the close, the hand's distance to the
-    expert's point split into xy and z; a rollout that never closed reports its nearest approach instead."""
+    expert's point and its x, y (closing axis) and z parts; a rollout that never closed reports its
+    nearest approach instead."""
     tool = diagnosis_tool("diagnose_rollouts")
     target = np.array([0.10, 0.00, 0.80])
-    eef = np.array([[0.10, 0.00, 1.00], [0.13, 0.04, 0.85], [0.103, 0.004, 0.802], [0.10, 0.00, 0.95]])   # 4 steps
-    assert tool.hand_to_target(eef, target, 1) == ", 71 mm from the expert's point (xy 50, z +50)"
-    assert tool.hand_to_target(eef, target, None) == "; nearest at step 2, 5 mm from the expert's point (xy 5, z +2)"
+    eef = np.array([[0.10, 0.00, 1.00], [0.13, -0.04, 0.85], [0.103, 0.004, 0.802], [0.10, 0.00, 0.95]])   # 4 steps
+    assert tool.hand_to_target(eef, target, 1) == ", 71 mm from the expert's point (x +30, y -40, z +50)"
+    assert tool.hand_to_target(eef, target, None) == "; nearest at step 2, 5 mm from the expert's point (x +3, y +4, z +2)"
 
 
 def test_top2_margin_is_the_lead_of_the_best_patch():
