@@ -81,62 +81,6 @@ def parse_args():
     return p.parse_args()
 
 
-def census(args, names) -> None:
-    """Where the m keypoints land (object / gripper / robot / table / background, MuJoCo
-    segmentation of the policy camera, every 5th step): the scripted expert's episodes on the
-    training objects (the states the demos visit) and the DVK policy's rollouts on unseen objects.
-    Writes <results>/keypoint_census.json, .md and .png (paper Fig. 3 with a legend)."""
-    refs = C.load_npz(args.out, "python 03_cluster_references.py")
-    oracle = args.oracle_references is not None
-    if oracle and (args.census_policy or "centroids" not in refs):
-        raise C.DVKError(f"--oracle-references tallies the expert only, over the M candidates of a stage-03 file "
-                         f"(its 'centroids'); drop --census-policy, or rerun python 03_cluster_references.py --out {args.out}")
-    if oracle:
-        C.ensure_writable_dir(args.oracle_references.parent)                          # before the long census
-    by_votes = np.argsort(-refs["votes"], kind="stable") if oracle else None          # M cluster ids, most voted first
-    candidates = refs["centroids"][by_votes] if oracle else refs["reference_features"]   # M or m x 384
-    vit = C.ViTStateEncoder("dvk", str(refs["backbone"]), candidates, int(refs["image_size"]))
-    with np.load(args.demos / f"{C.folder_name(names[0])}.npz") as d:
-        size, camera = int(d["image_size"]), C.camera_view(d)
-    sets = {"expert, training objects": [(n, None) for n in names]}
-    if args.census_policy:
-        pol = C.load_policy(args.census_policy, "python 04_train_bc.py")
-        sets["DVK-MLP, unseen objects"] = [(n, pol) for n in args.census_objects]
-    table, examples = {}, {}
-    for label, jobs in sets.items():
-        counts = np.zeros((len(candidates), len(C.SEG_CLASSES)), np.int64)
-        for name, pol in jobs:
-            envs = [C.make_env(name, size, render=True, seed=i, camera=camera) for i in range(2)]
-            probe = C.KeypointCensus(C.ExpertPolicy(envs) if pol is None else C.make_live_policy(*pol), vit, int(refs["grid"]))
-            C.run_lockstep(envs, probe, C.even_yaws(args.census_rollouts), C.HORIZON)
-            for e in envs:
-                e.close()
-            counts += probe.counts
-            examples.setdefault(label, probe.example)
-        table[label] = C.census_summary(counts)
-        print(f"{label}: " + ", ".join(f"{c} {100 * v:.1f}%" for c, v in table[label]["share"].items()))
-    C.write_census(C.ensure_writable_dir(args.results), table, examples, size,
-                   dict(references=str(args.out), rollouts=args.census_rollouts, candidates=oracle,
-                        objects={k: [n for n, _ in v] for k, v in sets.items()}))
-    if oracle:
-        counts = np.array(table["expert, training objects"]["counts"])                # M x SEG_CLASSES
-        rank, share = object_oracle(counts, args.m)                                    # m ranks, M shares
-        chosen = by_votes[rank]                                                           # m cluster ids
-        C.save_npz_atomic(args.oracle_references, **{**refs, "reference_features": refs["centroids"][chosen].astype(np.float32),
-                          "kept": chosen, "m": np.int64(len(chosen)), "selection": np.str_("object-oracle"),
-                          "object_share": share[np.argsort(by_votes)]})                   # M, by cluster id
-        print(f"object oracle: kept m={len(chosen)} of M={len(counts)} candidates, {100 * share[rank[-1]]:.0f}-"
-              f"{100 * share[rank[0]]:.0f}% of their keypoints on the object; {int((share > 0.5).sum())} candidates "
-              f"land there more than half the time -> wrote {args.oracle_references}")
-
-
-def object_oracle(counts: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """counts M x SEG_CLASSES (KeypointCensus) -> the m candidates whose keypoints land on the object
-    (class 0) most often, most first (ties: the lower row first), and each row's share."""
-    share = counts[:, 0] / np.maximum(counts.sum(1), 1)                               # M
-    return np.argsort(-share, kind="stable")[:m], share
-
-
 def load_features(name: str, folder: str, features_dir: Path, preset: str) -> dict:
     """One object's stage-02 file, checked: shapes, dtypes, finite values."""
     path = features_dir / f"{folder}.npz"
@@ -307,7 +251,7 @@ def main():
         raise C.DVKError(f"need --every >= 1, --first-frames >= 1, 1 <= m <= M and 0 <= --heatmap-ref < m; got every={every}, "
                          f"first-frames={args.first_frames}, M={args.M}, m={args.m}, heatmap-ref={args.heatmap_ref}")
     if args.census:
-        census(args, names)
+        C.keypoint_census(args, names)
         return
 
     # 2. the training objects' features, all from one extraction, and the figures' demo frames

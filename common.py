@@ -3667,6 +3667,66 @@ def write_census(out: Path, table: dict, examples: dict, size: int, meta: dict) 
     print("\n".join(lines) + f"\nwrote {out / 'keypoint_census.json'}, .md and .png")
 
 
+def keypoint_census(args, names) -> None:
+    """Where the m keypoints land (object / gripper / robot / table / background, MuJoCo
+    segmentation of the policy camera, every 5th step): the scripted expert's episodes on the
+    training objects (the states the demos visit) and the DVK policy's rollouts on unseen objects.
+    Writes <results>/keypoint_census.json, .md and .png (paper Fig. 3 with a legend). With
+    --oracle-references FILE: all M candidates of --out tallied over the expert's episodes, and FILE the
+    references file with the m that land on the object most often (a diagnosis: the segmentation is an
+    oracle no image policy has). `args`: 03's (out, demos, results, m, census_policy, census_objects,
+    census_rollouts, oracle_references)."""
+    refs = load_npz(args.out, "python 03_cluster_references.py")
+    oracle = args.oracle_references is not None
+    if oracle and (args.census_policy or "centroids" not in refs):
+        raise DVKError(f"--oracle-references tallies the expert only, over the M candidates of a stage-03 file "
+                         f"(its 'centroids'); drop --census-policy, or rerun python 03_cluster_references.py --out {args.out}")
+    if oracle:
+        ensure_writable_dir(args.oracle_references.parent)                          # before the long census
+    by_votes = np.argsort(-refs["votes"], kind="stable") if oracle else None          # M cluster ids, most voted first
+    candidates = refs["centroids"][by_votes] if oracle else refs["reference_features"]   # M or m x 384
+    vit = ViTStateEncoder("dvk", str(refs["backbone"]), candidates, int(refs["image_size"]))
+    with np.load(args.demos / f"{folder_name(names[0])}.npz") as d:
+        size, camera = int(d["image_size"]), camera_view(d)
+    sets = {"expert, training objects": [(n, None) for n in names]}
+    if args.census_policy:
+        pol = load_policy(args.census_policy, "python 04_train_bc.py")
+        sets["DVK-MLP, unseen objects"] = [(n, pol) for n in args.census_objects]
+    table, examples = {}, {}
+    for label, jobs in sets.items():
+        counts = np.zeros((len(candidates), len(SEG_CLASSES)), np.int64)
+        for name, pol in jobs:
+            envs = [make_env(name, size, render=True, seed=i, camera=camera) for i in range(2)]
+            probe = KeypointCensus(ExpertPolicy(envs) if pol is None else make_live_policy(*pol), vit, int(refs["grid"]))
+            run_lockstep(envs, probe, even_yaws(args.census_rollouts), HORIZON)
+            for e in envs:
+                e.close()
+            counts += probe.counts
+            examples.setdefault(label, probe.example)
+        table[label] = census_summary(counts)
+        print(f"{label}: " + ", ".join(f"{c} {100 * v:.1f}%" for c, v in table[label]["share"].items()))
+    write_census(ensure_writable_dir(args.results), table, examples, size,
+                   dict(references=str(args.out), rollouts=args.census_rollouts, candidates=oracle,
+                        objects={k: [n for n, _ in v] for k, v in sets.items()}))
+    if oracle:
+        counts = np.array(table["expert, training objects"]["counts"])                # M x SEG_CLASSES
+        rank, share = object_oracle(counts, args.m)                                    # m ranks, M shares
+        chosen = by_votes[rank]                                                           # m cluster ids
+        save_npz_atomic(args.oracle_references, **{**refs, "reference_features": refs["centroids"][chosen].astype(np.float32),
+                          "kept": chosen, "m": np.int64(len(chosen)), "selection": np.str_("object-oracle"),
+                          "object_share": share[np.argsort(by_votes)]})                   # M, by cluster id
+        print(f"object oracle: kept m={len(chosen)} of M={len(counts)} candidates, {100 * share[rank[-1]]:.0f}-"
+              f"{100 * share[rank[0]]:.0f}% of their keypoints on the object; {int((share > 0.5).sum())} candidates "
+              f"land there more than half the time -> wrote {args.oracle_references}")
+
+
+def object_oracle(counts: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """counts M x SEG_CLASSES (KeypointCensus) -> the m candidates whose keypoints land on the object
+    (class 0) most often, most first (ties: the lower row first), and each row's share."""
+    share = counts[:, 0] / np.maximum(counts.sum(1), 1)                               # M
+    return np.argsort(-share, kind="stable")[:m], share
+
+
 # --- environments in worker processes (05_evaluate.py --workers) -------------------------------
 #
 # In process, the lockstep loop steps its E envs one after another while the ViT waits. An

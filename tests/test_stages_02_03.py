@@ -183,13 +183,8 @@ def test_object_oracle_keeps_the_candidates_that_land_on_the_object(chain, tmp_p
     """03 --census --oracle-references (issue 11's diagnosis): all M candidates are tallied and the m
     whose keypoints land on the object most often are kept, most first; planted counts, then the
     tiny chain's file (its rows are --out's centroids, the shares by cluster id)."""
-    import importlib.util
-    from conftest import ROOT
-    spec = importlib.util.spec_from_file_location("stage03", ROOT / "03_cluster_references.py")
-    stage03 = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(stage03)
     counts = np.array([[1, 0, 9, 0, 0], [8, 2, 0, 0, 0], [0, 0, 0, 0, 0], [5, 0, 0, 5, 0], [10, 0, 0, 0, 0]])
-    rank, share = stage03.object_oracle(counts, 3)
+    rank, share = C.object_oracle(counts, 3)
     assert rank.tolist() == [4, 1, 3] and np.allclose(share, [0.1, 0.8, 0.0, 0.5, 1.0])   # the empty row: 0, not NaN
     feats, out = chain["features"], tmp_path / "references_oracle.npz"
     run_script("03_cluster_references.py", "--preset", "tiny", "--census", "--features", feats, "--demos", chain["demos"],
