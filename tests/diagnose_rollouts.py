@@ -6,6 +6,11 @@ got there and did not close, or never got there).
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" --yaw-noise 19
     python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s0/policy.pt --objects "Mug D" --rollouts 10 --demos demos
+    python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s{0,1,2,3,4}/policy.pt --objects Pan --rollouts 10   # 5 seeds
+
+At the end the misses are summed up per object over every policy given (miss_summary): the lifts, the
+misses that closed and those that never closed, each with the median offset of the hand from the
+expert's grasp point along x, y (the closing axis) and z.
 
 --yaw-noise / --xy-noise (state-mlp only) give the policy the object's pose misread by a fixed error per
 rollout, drawn from a normal of that std (deg, mm; per rollout, as a keypoint reading is wrong at a
@@ -58,6 +63,13 @@ def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
     return False, np.array(eef), np.array(grip)
 
 
+def hand_offset(eef, target, close) -> np.ndarray:
+    """The hand minus the expert's grasp point (mm, world x y z) at the close, or, for a rollout that
+    never closed, at its nearest approach; and that step."""
+    step = close if close is not None else int(np.argmin(np.linalg.norm(eef - target, axis=1)))
+    return step, 1000 * (eef[step] - target)
+
+
 def hand_to_target(eef, target, close) -> str:
     """Where the hand was against the expert's grasp point: at the close, or (never closed) at its nearest.
 
@@ -65,10 +77,30 @@ def hand_to_target(eef, target, close) -> str:
     and still holds), y (the closing axis: the fingers close along world y, the gripper cannot turn; off
     by more than about half the opening, one finger lands on the wall) and z (+: above the point, the
     descent stopped short or the close came early; the expert closes within 4 mm of its point)."""
-    step = close if close is not None else int(np.argmin(np.linalg.norm(eef - target, axis=1)))
-    d = 1000 * (eef[step] - target)                              # 3: hand - grasp point (mm)
+    step, d = hand_offset(eef, target, close)
     where = f"{np.linalg.norm(d):.0f} mm from the expert's point (x {d[0]:+.0f}, y {d[1]:+.0f}, z {d[2]:+.0f})"
     return f", {where}" if close is not None else f"; nearest at step {step}, {where}"
+
+
+def miss_summary(outcomes) -> list[str]:
+    """Per object (and all) over every policy rolled out: [(object, lifted, closed, offset mm)] -> lines
+    with the lifts and, for the lifts, the misses that closed and those that never closed, the median
+    |x|, |y| and z of the hand against the expert's point (at the close; at the nearest approach for a
+    miss that never closed): whether the misses aim wrong or get there and do not close."""
+    def medians(ds):
+        d = np.array(ds).reshape(-1, 3)
+        return (f"median |x| {np.median(np.abs(d[:, 0])):.0f}, |y| {np.median(np.abs(d[:, 1])):.0f}, "
+                f"z {np.median(d[:, 2]):+.0f} mm") if len(d) else "-"
+    lines = []
+    for name in [*dict.fromkeys(o[0] for o in outcomes), "all"]:
+        mine = [o for o in outcomes if name in ("all", o[0])]
+        groups = {"lifts": [o for o in mine if o[1]], "misses that closed": [o for o in mine if not o[1] and o[2]],
+                  "misses that never closed": [o for o in mine if not o[1] and not o[2]]}
+        k, n = len(groups["lifts"]), len(mine)
+        lo, hi = C.wilson(k, n)
+        parts = [f"{len(g)} {label} ({medians([o[3] for o in g if o[3] is not None])})" for label, g in groups.items()]
+        lines.append(f"{name:>12s}: lifts {k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]; " + "; ".join(parts))
+    return lines
 
 
 class MisreadPose:
@@ -132,7 +164,8 @@ def placements(name: str, n: int, demos: Path | None = None, centre: bool = Fals
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("policy", type=Path, help="a policy.pt of 04_train_bc.py")
+    p.add_argument("policy", type=Path, nargs="+", help="policy.pt files of 04_train_bc.py (e.g. one per seed): "
+                   "each rolled out in turn, the misses summed up over all at the end")
     p.add_argument("--objects", nargs="+", required=True, help="objects to roll out")
     p.add_argument("--rollouts", type=int, default=20, help="yaws per object, evenly over 360 deg")
     p.add_argument("--yaw-noise", type=float, default=0.0, help="state-mlp: std (deg) of a per-rollout error in the yaw it reads")
@@ -146,7 +179,19 @@ def main():
                    "centre as 05 places it (the xy the demos jittered by up to 1 cm set to 0)")
     args = p.parse_args()
     torch.set_num_threads(1)
-    model, meta = C.load_policy(args.policy, "04_train_bc.py")
+    outcomes = []
+    for path in args.policy:
+        if len(args.policy) > 1:
+            print(f"--- {path}", flush=True)
+        diagnose(path, args, outcomes)
+    print(f"--- over {len(args.policy)} {'policies' if len(args.policy) > 1 else 'policy'}")
+    print("\n".join(miss_summary(outcomes)))
+
+
+def diagnose(path: Path, args, outcomes: list) -> None:
+    """One policy at every placement of every object: a line per rollout, the lifts per object; each
+    rollout's (object, lifted, closed, hand offset) appended to outcomes."""
+    model, meta = C.load_policy(path, "04_train_bc.py")
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
     if vision and (args.yaw_noise or args.xy_noise or args.pose_probe):
         raise C.DVKError("--yaw-noise / --xy-noise / --pose-probe misread the privileged state: pass a state-mlp policy.pt")
@@ -182,6 +227,7 @@ def main():
             miss = f"closed at step {close}" if close is not None else "never closed"
             if target is not None:
                 miss += hand_to_target(eef, target, close)
+            outcomes.append((name, ok, close is not None, hand_offset(eef, target, close)[1] if target is not None else None))
             misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off"
                        + (f", as {C.display_name(read_as[2])}" if probe else "") + ")" if misread_any else "")
             print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)

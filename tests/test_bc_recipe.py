@@ -555,6 +555,22 @@ def test_diagnosis_splits_the_miss_along_the_closing_axis():
     assert tool.hand_to_target(eef, target, None) == "; nearest at step 2, 5 mm from the expert's point (x +3, y +4, z +2)"
 
 
+def test_diagnosis_sums_the_misses_up_over_policies():
+    """diagnose_rollouts.miss_summary on planted outcomes of two objects: per object and in all, the lifts
+    with their interval and the lifts, the misses that closed and those that never closed, each with the
+    median |x|, |y| and z of the hand against the expert's point."""
+    tool = diagnosis_tool("diagnose_rollouts")
+    outcomes = [("Pan", True, True, np.array([2.0, -4.0, 1.0])), ("Pan", False, True, np.array([-30.0, 20.0, 5.0])),
+                ("Pan", False, True, np.array([10.0, -40.0, 7.0])), ("Pan", False, False, np.array([1.0, 3.0, -2.0])),
+                ("Mug D", True, True, np.array([0.0, 1.0, 0.0]))]
+    pan, mug, everything = tool.miss_summary(outcomes)
+    assert pan.split() == ("Pan: lifts 1/4 = 25% [5-70]; 1 lifts (median |x| 2, |y| 4, z +1 mm); "
+                           "2 misses that closed (median |x| 20, |y| 30, z +6 mm); "
+                           "1 misses that never closed (median |x| 1, |y| 3, z -2 mm)").split()
+    assert mug.split()[:4] == ["Mug", "D:", "lifts", "1/1"] and "0 misses that closed (-)" in mug
+    assert everything.split()[:3] == ["all:", "lifts", "2/5"]
+
+
 def test_top2_margin_is_the_lead_of_the_best_patch():
     """tests/keypoint_shift.top2_margin: per frame and reference, the best patch's cosine similarity
     minus the second best's; planted on one-hot keys where the answer is known."""
