@@ -3119,8 +3119,8 @@ def bc_visual_state(name: str, demo, args, refs: dict, resize, train_folders) ->
         raise DVKError(f"{args.features / folder}.npz was extracted with {made[0]} at {made[1]} px "
                        f"({made[2]}x{made[2]} grid) but {refs.get('features', args.references)} comes from "
                        f"{want[0]} at {want[1]} px ({want[2]}x{want[2]}); {redo} so they agree")
+    redo = command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
     if len(demo["actions"]) != int(feat["frames"]) or recorded_camera(feat) != camera_view(demo):
-        redo = command("02_extract_features.py", args.preset, [name], demos=args.demos, out=args.features, force=True)
         raise DVKError(f"{folder}: {len(demo['actions'])} demo frames ({camera_view(demo)} camera) but "
                        f"{int(feat['frames'])} feature frames ({recorded_camera(feat)} camera); rerun {redo}")
     held = int(feat.get("first_frames", 0))              # 02 --first-frames N: each episode's first N only
@@ -3129,9 +3129,9 @@ def bc_visual_state(name: str, demo, args, refs: dict, resize, train_folders) ->
                        f"train the still input on them (--first-frame only, --first-frame-jitter <= {held}) or "
                        f"re-extract every frame")
     state = vit_state_offline(args.encoder, feat, refs["reference_features"])   # R x D: the file's rows
-    if len(state) != len(held_frames(feat)):
-        raise DVKError(f"{args.features / folder}.npz holds {len(state)} rows for {len(held_frames(feat))} frames; "
-                       f"rerun {command('02_extract_features.py', args.preset, [name], demos=args.demos, out=args.features, force=True)}")
+    frames = len(held_frames(feat))
+    if len(state) != frames:
+        raise DVKError(f"{args.features / folder}.npz holds {len(state)} rows for {frames} frames; rerun {redo}")
     return rows_to_frames(state, feat), str(feat.get("dtype", "bf16"))           # T x D
 
 
@@ -3258,8 +3258,8 @@ def std_floor(encoder: str, floor: float) -> dict:
 
 def add_recipe_args(p) -> None:
     """04's behaviour-cloning recipe flags (README "BC's upper bound, the recipe ..."); each is
-    checked where 04 builds its spec (first_frame_jitter, keypoint_augmentation, visual_bottleneck,
-    std_floor above), and the defaults are the paper's plain MSE MLP."""
+    checked together by recipe_spec (below) before 04 reads any data, and the defaults are the paper's
+    plain MSE MLP."""
     p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
                    "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
     p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "

@@ -63,7 +63,7 @@ def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
     return False, np.array(eef), np.array(grip)
 
 
-def hand_offset(eef, target, close) -> np.ndarray:
+def hand_offset(eef, target, close) -> tuple[int, np.ndarray]:
     """The hand minus the expert's grasp point (mm, world x y z) at the close, or, for a rollout that
     never closed, at its nearest approach; and that step."""
     step = close if close is not None else int(np.argmin(np.linalg.norm(eef - target, axis=1)))
