@@ -1,7 +1,9 @@
 """Where a trained policy fails: per yaw, the expert's plan (pinch kind, its rank, a turn first) beside
 the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point, split into x,
 y (the closing axis) and z; a rollout that never closes gives its nearest approach instead: whether the hand
-got there and did not close, or never got there).
+got there and did not close, or never got there), and what the hand does at its close (close_dynamics:
+still descending or at rest, where the fingers stop, how long it waits before rising, whether it reopens),
+beside the expert's own rollout at the same placement.
 
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" --yaw-noise 19
@@ -10,7 +12,8 @@ got there and did not close, or never got there).
 
 At the end the misses are summed up per object over every policy given (miss_summary): the lifts, the
 misses that closed and those that never closed, each with the median offset of the hand from the
-expert's grasp point along x, y (the closing axis) and z.
+expert's grasp point along x, y (the closing axis) and z, and the medians at the close of the lifts, of the
+misses that closed and of the expert (the first policy's placements).
 
 --yaw-noise / --xy-noise (state-mlp only) give the policy the object's pose misread by a fixed error per
 rollout, drawn from a normal of that std (deg, mm; per rollout, as a keypoint reading is wrong at a
@@ -48,19 +51,55 @@ import common as C  # noqa: E402
 
 
 def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
-    """One episode: per step the eef position and the grip command; success and steps."""
+    """One episode: per step the eef position, the grip command and the fingers' gap (m); success."""
     env.set_next_placement(math.radians(yaw), xy)
     obs = env.reset()
     if start:
         start()
-    eef, grip = [], []
+    eef, grip, gap = [], [], []
     for _ in range(C.HORIZON):
         a = act(obs)
         eef.append(obs["robot0_eef_pos"].copy()), grip.append(float(a[3]))
+        gap.append(float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1]))
         obs, *_ = env.step(a)
         if env._check_success():
-            return True, np.array(eef), np.array(grip)
-    return False, np.array(eef), np.array(grip)
+            break
+    return bool(env._check_success()), np.array(eef), np.array(grip), np.array(gap)
+
+
+def first_close(grip) -> int | None:
+    """The first step whose grip command closes (> 0.5), None if none does."""
+    return int(np.argmax(grip > 0.5)) if (grip > 0.5).any() else None
+
+
+SLIPPED_MM = 5.0   # fingers this close at the end held nothing: the wall slipped out (or was never between them)
+
+
+def close_dynamics(eef, grip, gap, close) -> dict | None:
+    """What the hand does at and after its close (None if it never closed), in mm and steps:
+    descent  the hand's z velocity over the step into the close (-: still going down)
+    wait     steps from the close until the hand is 5 mm above its height there (None: it never rose)
+    at_rise  the fingers' gap when it rises (the expert rises once they have stopped closing, on the wall)
+    final    their gap at the end (below SLIPPED_MM: nothing between them, the wall slipped out)
+    reopen   whether the grip command opens again (<= 0.5) after the close"""
+    if close is None:
+        return None
+    z = eef[close:, 2]
+    risen = np.nonzero(z > z[0] + 0.005)[0]
+    wait = int(risen[0]) if len(risen) else None
+    return dict(descent=1000 * float(eef[close, 2] - eef[max(close - 1, 0), 2]), wait=wait,
+                at_rise=1000 * float(gap[close + wait]) if wait is not None else None,
+                final=1000 * float(gap[-1]), reopen=bool((grip[close:] <= 0.5).any()))
+
+
+def dynamics_text(d: dict | None) -> str:
+    """One rollout's close_dynamics as a short clause."""
+    if d is None:
+        return ""
+    rise = (f"rises after {d['wait']} steps, fingers at {d['at_rise']:.0f} mm" if d["wait"] is not None
+            else "never rises")
+    return (f"; at the close z {d['descent']:+.1f} mm/step, {rise}, at the end {d['final']:.0f} mm"
+            + (", reopens" if d["reopen"] else ""))
 
 
 def hand_offset(eef, target, close) -> tuple[int, np.ndarray]:
@@ -82,15 +121,30 @@ def hand_to_target(eef, target, close) -> str:
     return f", {where}" if close is not None else f"; nearest at step {step}, {where}"
 
 
-def miss_summary(outcomes) -> list[str]:
-    """Per object (and all) over every policy rolled out: [(object, lifted, closed, offset mm)] -> lines
-    with the lifts and, for the lifts, the misses that closed and those that never closed, the median
-    |x|, |y| and z of the hand against the expert's point (at the close; at the nearest approach for a
-    miss that never closed): whether the misses aim wrong or get there and do not close."""
+def miss_summary(outcomes, expert=()) -> list[str]:
+    """Per object (and all) over every policy rolled out: [(object, lifted, closed, offset mm[, dynamics])]
+    -> lines with the lifts and, for the lifts, the misses that closed and those that never closed, the
+    median |x|, |y| and z of the hand against the expert's point (at the close; at the nearest approach
+    for a miss that never closed): whether the misses aim wrong or get there and do not close. Where the
+    outcomes carry close_dynamics, a line per object with the medians at the close of the lifts and of
+    the misses that closed, and of the expert's own rollouts at the same placements (expert: its
+    close_dynamics, [(object, dynamics)])."""
     def medians(ds):
         d = np.array(ds).reshape(-1, 3)
         return (f"median |x| {np.median(np.abs(d[:, 0])):.0f}, |y| {np.median(np.abs(d[:, 1])):.0f}, "
                 f"z {np.median(d[:, 2]):+.0f} mm") if len(d) else "-"
+
+    def at_close(label, ds):
+        ds = [d for d in ds if d is not None]
+        if not ds:
+            return f"{label} -"
+        rose = [d for d in ds if d["wait"] is not None]
+        return (f"{label} ({len(ds)}): z {np.median([d['descent'] for d in ds]):+.1f} mm/step, "
+                f"{len(ds) - len(rose)} never rise, "
+                + (f"the rest after {np.median([d['wait'] for d in rose]):.0f} steps with the fingers at "
+                   f"{np.median([d['at_rise'] for d in rose]):.0f} mm, " if rose else "")
+                + f"{sum(d['final'] < SLIPPED_MM for d in rose)} end with nothing between the fingers, "
+                f"{sum(d['reopen'] for d in ds)} reopen")
     lines = []
     for name in [*dict.fromkeys(o[0] for o in outcomes), "all"]:
         mine = [o for o in outcomes if name in ("all", o[0])]
@@ -100,6 +154,11 @@ def miss_summary(outcomes) -> list[str]:
         lo, hi = C.wilson(k, n)
         parts = [f"{len(g)} {label} ({medians([o[3] for o in g if o[3] is not None])})" for label, g in groups.items()]
         lines.append(f"{name:>12s}: lifts {k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]; " + "; ".join(parts))
+        if any(len(o) > 4 for o in mine):
+            mine_expert = [d for e, d in expert if name in ("all", e)]
+            lines.append(f"{'':>12s}  at the close (medians): " + "; ".join(
+                [at_close(label, [o[4] for o in groups[label]]) for label in ("lifts", "misses that closed")]
+                + ([at_close("the expert", mine_expert)] if mine_expert else [])))
     return lines
 
 
@@ -179,18 +238,19 @@ def main():
                    "centre as 05 places it (the xy the demos jittered by up to 1 cm set to 0)")
     args = p.parse_args()
     torch.set_num_threads(1)
-    outcomes = []
+    outcomes, expert = [], []
     for path in args.policy:
         if len(args.policy) > 1:
             print(f"--- {path}", flush=True)
-        diagnose(path, args, outcomes)
+        diagnose(path, args, outcomes, expert if path == args.policy[0] else [])
     print(f"--- over {len(args.policy)} {'policies' if len(args.policy) > 1 else 'policy'}")
-    print("\n".join(miss_summary(outcomes)))
+    print("\n".join(miss_summary(outcomes, expert)))
 
 
-def diagnose(path: Path, args, outcomes: list) -> None:
+def diagnose(path: Path, args, outcomes: list, expert_outcomes: list) -> None:
     """One policy at every placement of every object: a line per rollout, the lifts per object; each
-    rollout's (object, lifted, closed, hand offset) appended to outcomes."""
+    rollout's (object, lifted, closed, hand offset, close_dynamics) appended to outcomes, and the
+    expert's (object, close_dynamics) at the same placements to expert_outcomes."""
     model, meta = C.load_policy(path, "04_train_bc.py")
     vision = model.spec["encoder"] not in C.PRIVILEGED_STATES
     if vision and (args.yaw_noise or args.xy_noise or args.pose_probe):
@@ -215,19 +275,23 @@ def diagnose(path: Path, args, outcomes: list) -> None:
                                                          + (f", turned {math.degrees(plan.turn):+.0f} deg first" if plan.turn else ""))
             target = None
             if plan is not None:
-                rollout(env, expert.act, yaw, lambda: expert.start(plan), xy)
+                _, e_eef, e_grip, e_gap = rollout(env, expert.act, yaw, lambda: expert.start(plan), xy)
                 target = expert.target.copy()
+                expert_outcomes.append((name, close_dynamics(e_eef, e_grip, e_gap, first_close(e_grip))))
             d_yaw, d_xy = rng.normal(0, math.radians(args.yaw_noise)), rng.normal(0, args.xy_noise / 1000, 2)
             read_as = probe.misreading(env, yaw, xy) if probe else (d_yaw, d_xy, None)
             d_yaw, d_xy = read_as[:2]
             policy.reset(0, MisreadPose(env, *read_as) if misread_any else env, yaw)
-            ok, eef, grip = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
+            ok, eef, grip, gap = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
             lifted.setdefault(name, []).append(ok)
-            close = int(np.argmax(grip > 0.5)) if (grip > 0.5).any() else None
+            close = first_close(grip)
+            dynamics = close_dynamics(eef, grip, gap, close)
             miss = f"closed at step {close}" if close is not None else "never closed"
             if target is not None:
                 miss += hand_to_target(eef, target, close)
-            outcomes.append((name, ok, close is not None, hand_offset(eef, target, close)[1] if target is not None else None))
+            miss += dynamics_text(dynamics)
+            outcomes.append((name, ok, close is not None, hand_offset(eef, target, close)[1] if target is not None else None,
+                             dynamics))
             misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off"
                        + (f", as {C.display_name(read_as[2])}" if probe else "") + ")" if misread_any else "")
             print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)

@@ -571,6 +571,27 @@ def test_diagnosis_sums_the_misses_up_over_policies():
     assert everything.split()[:3] == ["all:", "lifts", "2/5"]
 
 
+def test_diagnosis_tells_a_slip_from_a_hand_that_never_rises():
+    """diagnose_rollouts.close_dynamics on planted steps: the z velocity into the close, the steps until the
+    hand is 5 mm up with the fingers' gap then, and the gap at the end (a wall that slipped out: ~0); a hand
+    that holds and never rises says so; miss_summary counts both kinds beside the expert's rollouts."""
+    tool = diagnosis_tool("diagnose_rollouts")
+    z = np.array([0.90, 0.86, 0.84, 0.84, 0.84, 0.842, 0.844, 0.85, 0.86])            # closes at step 2, 6 mm up at 7
+    eef = np.stack([np.zeros_like(z), np.zeros_like(z), z], 1)
+    grip = np.array([0.0, 0.0, 1, 1, 1, 1, 1, 1, 1])
+    slip = tool.close_dynamics(eef, grip, np.array([.04, .04, .04, .03, .02, .018, .016, .012, .002]), tool.first_close(grip))
+    assert slip == pytest.approx(dict(descent=-20.0, wait=5, at_rise=12.0, final=2.0, reopen=False))
+    flat = np.stack([np.zeros_like(z), np.zeros_like(z), np.minimum(z, 0.84)], 1)   # at rest at 0.84 from step 1 on
+    held = tool.close_dynamics(flat, grip, np.full(len(z), 0.024), 2)
+    assert held["wait"] is None and held["at_rise"] is None and held["final"] == pytest.approx(24.0)
+    assert tool.close_dynamics(eef, np.zeros(len(z)), np.zeros(len(z)), tool.first_close(np.zeros(len(z)))) is None
+    outcomes = [("Pan", False, True, np.zeros(3), slip), ("Pan", False, True, np.zeros(3), held)]
+    line = tool.miss_summary(outcomes, expert=[("Pan", slip)])[1]
+    assert "misses that closed (2): z -10.0 mm/step, 1 never rise, the rest after 5 steps with the fingers at 12 mm, " \
+           "1 end with nothing between the fingers, 0 reopen" in line
+    assert "the expert (1):" in line and line.startswith(" " * 12)
+
+
 def test_top2_margin_is_the_lead_of_the_best_patch():
     """tests/keypoint_shift.top2_margin: per frame and reference, the best patch's cosine similarity
     minus the second best's; planted on one-hot keys where the answer is known."""
