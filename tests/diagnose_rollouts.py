@@ -2,7 +2,7 @@
 the policy's rollout (lifted or not, when it closed, how far from the expert's grasp point, split into x,
 y (the closing axis) and z; a rollout that never closes gives its nearest approach instead: whether the hand
 got there and did not close, or never got there), and what the hand does at its close (close_dynamics:
-still descending or at rest, where the fingers stop, how long it waits before rising, whether it reopens),
+still descending or at rest, how long it waits before rising, the fingers' gap then and at the end, whether it reopens),
 beside the expert's own rollout at the same placement.
 
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" Pan Screwdriver --rollouts 20
