@@ -147,7 +147,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
             env.close()
             return None, None
     seconds = time.time() - t0
-    render_s, step_s = time_one_render(env, image_size), time_one_step(env)
+    render_s, step_s = C.time_one_render(env, image_size), C.time_one_step(env)
     env.close()
     episodes = {k: [e[k] for e in eps] for k in C.EPISODE_FIELDS}
     kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
@@ -172,28 +172,6 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     if steady:                                                   # only then: the default layout stays as it was
         arrays.update(steady_plans=np.int64(steady), steady_plan=steady_plan)
     return arrays, stats
-
-
-def time_one_step(env, repeats: int = 20) -> float:
-    """Seconds for one env step with the camera off (physics + controller + observables)."""
-    C.set_camera(env, False)
-    env.set_next_placement(0.0)
-    env.reset()
-    hold = np.zeros(4, dtype=np.float32)
-    t = time.perf_counter()
-    for _ in range(repeats):
-        env.step(hold)
-    C.set_camera(env, True)
-    return (time.perf_counter() - t) / repeats
-
-
-def time_one_render(env, image_size: int, repeats: int = 10) -> float:
-    """Seconds for one camera render at this resolution: the floor of a recorded frame's cost."""
-    env.sim.render(camera_name=C.CAMERA_NAME, width=image_size, height=image_size)
-    t = time.perf_counter()
-    for _ in range(repeats):
-        env.sim.render(camera_name=C.CAMERA_NAME, width=image_size, height=image_size)
-    return (time.perf_counter() - t) / repeats
 
 
 def contact_sheet(arrays: dict, path: Path, episodes: int = 4, per_episode: int = 6) -> None:

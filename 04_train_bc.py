@@ -57,7 +57,6 @@ with <method> = <encoder>-<head> (dvk-mlp, scratch-rnn, clsgem-mlp, dvk-mlp-M25m
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -135,17 +134,6 @@ def training_objects(args) -> list[str]:
     return C.PRESETS["tiny"]["objects"] if args.preset == "tiny" else C.INTER_TRAIN
 
 
-def load_references(path: Path, args) -> dict:
-    fold = args.fold if args.benchmark == "intra" else None
-    rerun = C.command("03_cluster_references.py", args.preset, benchmark=args.benchmark, fold=fold, out=path)
-    refs = C.load_npz(path, rerun, require=("reference_features", "backbone", "image_size", "grid"))
-    r = refs["reference_features"]
-    if r.ndim != 2 or r.shape[1] != 384 or r.dtype.kind != "f" or not np.isfinite(r).all() or not len(r):
-        raise C.DVKError(f"{path}: 'reference_features' should be finite floats m x 384, got {r.dtype} {r.shape}; "
-                         f"rerun `{rerun}`")
-    return refs
-
-
 def build_dataset(names, args, refs, resize):
     """obs (T x D states or T x S x S x 3 images), proprio T x 9, actions T x 4 and the episode
     bounds (E + 1 offsets) over all training objects' demos; their camera (size, view) and the dtype
@@ -176,35 +164,6 @@ def build_dataset(names, args, refs, resize):
     return X, torch.cat(proprio), torch.cat(actions), np.array(starts), cam.pop(), dtypes.pop()
 
 
-def minibatch_index(starts, batch, seq_len, gen) -> torch.Tensor:
-    """Frames for the MLP (batch) or windows of seq_len consecutive frames inside one episode for
-    the RNN (batch x seq_len), drawn uniformly."""
-    if not seq_len:
-        return torch.randint(int(starts[-1]), (batch,), generator=gen)
-    first = np.concatenate([np.arange(s, e - seq_len + 1) for s, e in zip(starts[:-1], starts[1:])])
-    pick = torch.as_tensor(first)[torch.randint(len(first), (batch,), generator=gen)]
-    return pick[:, None] + torch.arange(seq_len)                                  # B x L
-
-
-def check_yaws(n: int, seed: int) -> list[float]:
-    """The rollout check's n fixed yaws per object: evenly over 360 deg, shifted by half a step
-    (+ 7 deg per seed) so that they never coincide with 05's evaluation yaws 0, 360/n, ..."""
-    return [(y + 180.0 / n + 7.0 * seed) % 360 for y in C.even_yaws(n)]
-
-
-def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
-    """Lifts of the current weights in the training environments at check_yaws:
-    (mean success, {object: success}, {object: [k, n]})."""
-    model.eval()
-    policy, rates, counts = C.make_live_policy(model, meta, vit_cache), {}, {}
-    for name, envs in envs_by_object.items():
-        rs = C.run_lockstep(envs, policy, check_yaws(cfg["eval_rollouts"], seed), cfg["horizon"])
-        counts[name] = [int(sum(r.success for r in rs)), len(rs)]
-        rates[name] = counts[name][0] / len(rs)
-    model.train()
-    return float(np.mean(list(rates.values()))), rates, counts
-
-
 def main():
     """One run per fold x seed x method (the defaults: one), this shard's share of them."""
     args = parse_args()
@@ -232,7 +191,8 @@ def train(args, budget):
     privileged = args.encoder in C.PRIVILEGED_STATES
     # only DVK's keypoints read stage 03's references; [CLS] and [CLS]+GeM read stage 02's global
     # token alone; state-mlp and the image encoders (Scratch-MLP, ...) train without either
-    refs = load_references(args.references, args) if args.encoder in C.KEYPOINT_STATES else {
+    refs = C.load_references(args.references, args.preset, args.benchmark, args.fold if intra else None) \
+        if args.encoder in C.KEYPOINT_STATES else {
         "reference_features": np.zeros((0, 384), np.float32), "backbone": "none", "image_size": 0, "grid": 0}
     clustered_on = list(refs["objects"]) if "objects" in refs else []
     held_out = [n for n in (C.intra_fold(args.fold)["test"] if intra else []) if C.folder_name(n) in clustered_on]
@@ -293,7 +253,7 @@ def train(args, budget):
     for epoch in bar:
         losses = []
         for _ in range(cfg["steps"]):
-            idx = minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
+            idx = C.minibatch_index(starts, cfg["batch"], cfg["seq_len"], gen)        # B or B x L
             x = (C.jittered_batch(X_frames, idx, starts, args.first_frame_jitter, args.first_frame, gen)
                  if jitter else X[idx])                                                   # B x D
             x = C.augment_keypoints(x, gen, **augment) if augment else x                  # B x 2m
@@ -307,7 +267,7 @@ def train(args, budget):
             raise C.DVKError(f"the loss became {entry['loss']} at epoch {epoch}; lower the learning rate")
         check = envs_by_object and (epoch % cfg["eval_every"] == 0 or epoch == cfg["epochs"])
         if check:
-            entry["success"], entry["success_per_object"], entry["lifts"] = rollout_check(
+            entry["success"], entry["success_per_object"], entry["lifts"] = C.rollout_check(
                 model, meta, vit_cache, envs_by_object, cfg, args.seed)
         last_unchecked = not envs_by_object and epoch == cfg["epochs"]           # no rollouts: keep the last
         # >=: on a tie the later, longer-trained checkpoint wins
@@ -315,7 +275,7 @@ def train(args, budget):
             best = entry
             C.save_policy(run_dir / "policy.pt", model, {**meta, "epoch": epoch, "selection": entry})
         log.append(entry)
-        write_log(run_dir / "train_log.jsonl", log)
+        C.write_train_log(run_dir / "train_log.jsonl", log)
         if check:
             C.write_check_curve(run_dir, log, best["epoch"])
         C.save_training_state(run_dir, resume_key, model, opt, gen, log, best)     # resume.pt: epoch by epoch
@@ -334,11 +294,6 @@ def train(args, budget):
           f"{time.time() - t0:.0f} s; kept epoch {best['epoch']} "
           f"({'success %.1f %%' % (100 * best['success']) if 'success' in best else 'not rolled out'})"
           f" -> {run_dir / 'policy.pt'}")
-
-
-def write_log(path: Path, log: list) -> None:
-    """train_log.jsonl, rewritten whole and renamed into place after every epoch."""
-    C.write_atomic(path, lambda tmp: Path(tmp).write_text("".join(json.dumps(e) + "\n" for e in log)))
 
 
 if __name__ == "__main__":

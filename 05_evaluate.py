@@ -129,14 +129,7 @@ def load_seed_policies(args, group, seeds):
                    f"{train} --references {refs_mm}")
         model, meta = C.load_policy(path, how)
         if args.references is not None and meta["encoder"] in C.KEYPOINT_STATES:
-            refs = C.load_npz(args.references, C.command("03_cluster_references.py", args.preset, out=args.references),
-                              require=("reference_features", "backbone"))
-            if (str(refs["backbone"]), C.references_digest(refs["reference_features"])) != (
-                    meta["backbone"], meta["references_digest"]):
-                raise C.DVKError(f"{path} was trained on another backbone / reference set ({meta['backbone']}, "
-                                 f"{meta['references_digest']}) than {args.references} ({refs['backbone']}, "
-                                 f"{C.references_digest(refs['reference_features'])}); retrain it: {train} "
-                                 f"--references {args.references}")
+            C.check_references(path, meta, args.references, args.preset, train)
         meta["record"] = C.policy_record(model, meta)   # its digest, once per policy (kept beside its rollouts)
         out[s] = (model, meta)
     return out
@@ -188,27 +181,6 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
     return recorded
 
 
-def saved_settings(json_path: Path, args, cfg: dict) -> dict:
-    """--merge: R, R_train, the horizon and the seeds of the results it merges (the JSON, else the
-    newest part), not the preset's: merged under other settings, none of their rollouts would count.
-    A flag that contradicts them fails."""
-    parts = C.part_files(json_path)
-    src = json_path if json_path.exists() else (parts[-1] if parts else None)
-    if src is None:
-        return cfg
-    saved = C.load_json(src, C.rerun_05(src))
-    saved.setdefault("train_rollouts", saved.get("rollouts"))
-    cfg = dict(cfg)
-    for k in ("rollouts", "train_rollouts", "horizon", "seeds"):
-        given = getattr(args, k)
-        if k != "seeds" and given is not None and saved.get(k) is not None and given != saved[k]:
-            raise C.DVKError(f"{src} holds --{k.replace('_', '-')} {saved[k]}, not {given}: leave the flag out "
-                             f"to merge it, or rerun 05 without --merge to evaluate with {given}")
-        if given is None and saved.get(k) is not None:
-            cfg[k] = saved[k]
-    return cfg
-
-
 def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     """Steps 2-4 for one method: its policies, this shard's part of the R rollouts x S seeds per
     object (a rerun skips finished rollouts), everything that exists merged into the table, box plot
@@ -217,7 +189,7 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     stem = bench if args.expert else f"{bench}_{method}"
     json_path = out / f"{stem}.json"
     if args.merge:
-        cfg = saved_settings(json_path, args, cfg)
+        cfg = C.saved_settings(json_path, args, cfg)
     header = dict(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
                   rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
                   **({"train_rollouts": cfg["train_rollouts"]} if cfg["train_rollouts"] != cfg["rollouts"] else {}))

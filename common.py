@@ -723,6 +723,29 @@ def intra_fold(k: int) -> dict:
 def default_references(benchmark: str, fold: int, features: Path = Path("features")) -> Path:
     """Where stage 03 writes, and stage 04 reads, a split's references: beside the features."""
     return Path(features) / (f"references_intra{fold}.npz" if benchmark == "intra" else "references.npz")
+def load_references(path: Path, preset: str, benchmark: str = "inter", fold: int | None = None) -> dict:
+    """Stage 03's references file, checked: finite m x 384 reference features (a missing or bad
+    file is a one-line error naming the 03 command that writes it)."""
+    rerun = command("03_cluster_references.py", preset, benchmark=benchmark, fold=fold, out=path)
+    refs = load_npz(path, rerun, require=("reference_features", "backbone", "image_size", "grid"))
+    r = refs["reference_features"]
+    if r.ndim != 2 or r.shape[1] != 384 or r.dtype.kind != "f" or not np.isfinite(r).all() or not len(r):
+        raise DVKError(f"{path}: 'reference_features' should be finite floats m x 384, got {r.dtype} {r.shape}; "
+                       f"rerun `{rerun}`")
+    return refs
+
+
+def check_references(policy_path: Path, meta: dict, refs_path: Path, preset: str, retrain: str) -> None:
+    """05 --references: a keypoint policy must have been trained on this references file (its
+    backbone and reference digest); another one is a one-line error naming the 04 run to redo."""
+    refs = load_npz(refs_path, command("03_cluster_references.py", preset, out=refs_path),
+                    require=("reference_features", "backbone"))
+    if (str(refs["backbone"]), references_digest(refs["reference_features"])) != (meta["backbone"], meta["references_digest"]):
+        raise DVKError(f"{policy_path} was trained on another backbone / reference set ({meta['backbone']}, "
+                       f"{meta['references_digest']}) than {refs_path} ({refs['backbone']}, "
+                       f"{references_digest(refs['reference_features'])}); retrain it: {retrain} --references {refs_path}")
+
+
 # Inter-class (Sec. V): train on the yellow mug, the pan and the screwdriver; test on the rest.
 INTER_TRAIN = ["Mug D", "Pan", "Screwdriver"]
 INTER_TEST = [name for name in PAPER_OBJECTS if name not in INTER_TRAIN]  # 21 unseen objects
@@ -1686,6 +1709,28 @@ def set_camera(env, on: bool) -> None:
     """Switch the camera observable (the render, ~3/4 of a step's cost) on or off."""
     if env.use_camera_obs:
         env.modify_observable(f"{CAMERA_NAME}_image", "enabled", on)
+
+
+def time_one_step(env, repeats: int = 20) -> float:
+    """Seconds for one env step with the camera off (physics + controller + observables)."""
+    set_camera(env, False)
+    env.set_next_placement(0.0)
+    env.reset()
+    hold = np.zeros(4, dtype=np.float32)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        env.step(hold)
+    set_camera(env, True)
+    return (time.perf_counter() - t) / repeats
+
+
+def time_one_render(env, image_size: int, repeats: int = 10) -> float:
+    """Seconds for one camera render at this resolution: the floor of a recorded frame's cost."""
+    env.sim.render(camera_name=CAMERA_NAME, width=image_size, height=image_size)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        env.sim.render(camera_name=CAMERA_NAME, width=image_size, height=image_size)
+    return (time.perf_counter() - t) / repeats
 
 
 # ----------------------------------------------------------------------------------------------
@@ -3189,6 +3234,16 @@ def first_frame_jitter(first_frame, head: str, n: int) -> dict:
     return {"first_frame_jitter": n} if n != 1 else {}
 
 
+def minibatch_index(starts, batch, seq_len, gen) -> torch.Tensor:
+    """Frames for the MLP (batch) or windows of seq_len consecutive frames inside one episode for
+    the RNN (batch x seq_len), drawn uniformly."""
+    if not seq_len:
+        return torch.randint(int(starts[-1]), (batch,), generator=gen)
+    first = np.concatenate([np.arange(s, e - seq_len + 1) for s, e in zip(starts[:-1], starts[1:])])
+    pick = torch.as_tensor(first)[torch.randint(len(first), (batch,), generator=gen)]
+    return pick[:, None] + torch.arange(seq_len)                                  # B x L
+
+
 def jittered_batch(states, idx, starts, n: int, mode: str, gen) -> torch.Tensor:
     """T x D per-frame states, B rows -> the rows' --first-frame input with each first-frame state
     drawn from its episode's first n frames (jittered_first_frames): B x D ('only') or B x 2D."""
@@ -4030,6 +4085,25 @@ def _collect_steps(envs, chunk, obs, pending, asyn) -> list:
     return still
 
 
+def check_yaws(n: int, seed: int) -> list[float]:
+    """The rollout check's n fixed yaws per object: evenly over 360 deg, shifted by half a step
+    (+ 7 deg per seed) so that they never coincide with 05's evaluation yaws 0, 360/n, ..."""
+    return [(y + 180.0 / n + 7.0 * seed) % 360 for y in even_yaws(n)]
+
+
+def rollout_check(model, meta, vit_cache, envs_by_object, cfg, seed):
+    """Lifts of the current weights in the training environments at check_yaws:
+    (mean success, {object: success}, {object: [k, n]})."""
+    model.eval()
+    policy, rates, counts = make_live_policy(model, meta, vit_cache), {}, {}
+    for name, envs in envs_by_object.items():
+        rs = run_lockstep(envs, policy, check_yaws(cfg["eval_rollouts"], seed), cfg["horizon"])
+        counts[name] = [int(sum(r.success for r in rs)), len(rs)]
+        rates[name] = counts[name][0] / len(rs)
+    model.train()
+    return float(np.mean(list(rates.values()))), rates, counts
+
+
 # ---------------------------------------------------------------------------------------------
 # Shards and resume: a stage's work in disjoint parts, on many processes or machines, and
 # picked up again where an interrupted run stopped (README "Shards, resume and many machines")
@@ -4157,6 +4231,11 @@ def _same_config(a: dict, b: dict) -> bool:
     return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
 
 
+def write_train_log(path: Path, log: list) -> None:
+    """train_log.jsonl, rewritten whole and renamed into place after every epoch."""
+    write_atomic(path, lambda tmp: Path(tmp).write_text("".join(json.dumps(e) + "\n" for e in log)))
+
+
 def save_training_state(run_dir: Path, config: dict, model, opt, gen: torch.Generator, log: list, best) -> None:
     """runs/<name>/resume.pt, atomically after every epoch: the weights, Adam's moments, every RNG
     (minibatch generator, torch, numpy, python), the log and the kept checkpoint's entry."""
@@ -4233,6 +4312,27 @@ def rollout_stride(n: int, n_train: int | None) -> int:
         raise DVKError(f"--train-rollouts {n_train} must divide --rollouts {n} (the training yaws are every "
                        f"(R / it)-th test yaw), e.g. --rollouts 20 --train-rollouts 10")
     return n // n_train
+
+
+def saved_settings(json_path: Path, args, cfg: dict) -> dict:
+    """--merge: R, R_train, the horizon and the seeds of the results it merges (the JSON, else the
+    newest part), not the preset's: merged under other settings, none of their rollouts would count.
+    A flag that contradicts them fails."""
+    parts = part_files(json_path)
+    src = json_path if json_path.exists() else (parts[-1] if parts else None)
+    if src is None:
+        return cfg
+    saved = load_json(src, rerun_05(src))
+    saved.setdefault("train_rollouts", saved.get("rollouts"))
+    cfg = dict(cfg)
+    for k in ("rollouts", "train_rollouts", "horizon", "seeds"):
+        given = getattr(args, k)
+        if k != "seeds" and given is not None and saved.get(k) is not None and given != saved[k]:
+            raise DVKError(f"{src} holds --{k.replace('_', '-')} {saved[k]}, not {given}: leave the flag out "
+                             f"to merge it, or rerun 05 without --merge to evaluate with {given}")
+        if given is None and saved.get(k) is not None:
+            cfg[k] = saved[k]
+    return cfg
 
 
 def finished_rollouts(json_path: Path, config: dict, with_json: bool = True) -> tuple[dict, dict]:

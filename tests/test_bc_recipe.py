@@ -378,7 +378,7 @@ def test_rollout_checks_are_saved_and_drawn(chain):
     for obj, (k, n) in checks["checks"][0]["lifts"].items():
         assert n == 1 and k in (0, 1) and checks["checks"][0]["interval"][obj] == pytest.approx(list(C.wilson(k, n)))
     assert (run_dir / "checks.png").stat().st_size > 5000
-    assert stage(4).check_yaws(10, 0) == [18.0 + 36 * i for i in range(10)]      # 05 rolls out at 0, 36, ...
+    assert C.check_yaws(10, 0) == [18.0 + 36 * i for i in range(10)]      # 05 rolls out at 0, 36, ...
 
 
 def test_keypoint_swap_moves_whole_keypoints_between_rows():
