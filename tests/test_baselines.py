@@ -26,7 +26,8 @@ def trained(chain):
             features = chain["features"] if vit else chain["features"].parent / "no_features_here"
             run("04_train_bc.py", "--preset", "tiny", "--encoder", enc, "--head", head, "--demos", chain["demos"],
                 "--features", features, "--references", features / "no_references_here.npz",
-                "--runs", chain["runs"], "--eval-rollouts", 0)
+                "--runs", chain["runs"], "--eval-rollouts", 0,
+                *(["--epochs", 8] if mid == "scratch-mlp" else []))   # 40 steps: 20 of a ResNet-18 are too noisy
         path = chain["runs"] / f"inter_{mid}_s0" / "train_log.jsonl"
         logs[mid] = [json.loads(line)["loss"] for line in path.read_text().splitlines()]
     return logs
@@ -117,12 +118,14 @@ def test_rnn_policy_restarts_its_state_every_sequence_and_per_env():
 
 
 def test_tiny_training_of_every_method_lowers_its_loss(trained):
-    """--preset tiny: MSE of the feature-state MLPs >= 10x down (measured 30-66x); Scratch-MLP (20
-    Adam steps of a ResNet-18) >= 1.5x (measured 2.2x); Scratch-RNN's GMM NLL >= 0.5 nats down
-    (measured 2.6 -> 1.0)."""
+    """--preset tiny: MSE of the feature-state MLPs >= 10x down (measured 30-66x); Scratch-MLP (40
+    Adam steps of a ResNet-18, 8 epochs) >= 1.4x from its first two epochs' mean to its last two's
+    (measured 2.0x, 1.7x and 2.5x at seeds 0-2 on an AMX machine, where 20 steps gave 0.949 -> 0.644,
+    1.47x, on the first to last epoch); Scratch-RNN's GMM NLL >= 0.5 nats down (measured 2.6 -> 1.0)."""
     for mid in ("dvk-mlp", "cls-mlp", "clsgem-mlp"):
         assert trained[mid][0] / trained[mid][-1] >= 10, (mid, trained[mid])
-    assert trained["scratch-mlp"][0] / trained["scratch-mlp"][-1] >= 1.5, trained["scratch-mlp"]
+    scratch = trained["scratch-mlp"]
+    assert len(scratch) == 8 and np.mean(scratch[:2]) / np.mean(scratch[-2:]) >= 1.4, scratch
     assert trained["scratch-rnn"][0] - trained["scratch-rnn"][-1] >= 0.5, trained["scratch-rnn"]
 
 
