@@ -9,6 +9,10 @@ beside the expert's own rollout at the same placement.
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects "Mug D" --yaw-noise 19
     python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s0/policy.pt --objects "Mug D" --rollouts 10 --demos demos
     python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s{0,1,2,3,4}/policy.pt --objects Pan --rollouts 10   # 5 seeds
+    python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects Screwdriver --rollouts 10 --trace 5
+
+--trace K prints, after each rollout, every K-th step of the expert's and the policy's hand, grip command and
+the object's yaw side by side: where a turn or an approach parts from the expert's.
 
 At the end the misses are summed up per object over every policy given (miss_summary): the lifts, the
 misses that closed and those that never closed, each with the median offset of the hand from the
@@ -51,20 +55,38 @@ import common as C  # noqa: E402
 
 
 def rollout(env, act, yaw, start=None, xy=(0.0, 0.0)):
-    """One episode: per step the eef position, the grip command and the fingers' gap (m); success."""
+    """One episode: per step the eef position, the grip command, the fingers' gap (m) and the
+    object's yaw (deg); success."""
     env.set_next_placement(math.radians(yaw), xy)
     obs = env.reset()
     if start:
         start()
-    eef, grip, gap = [], [], []
+    eef, grip, gap, turned = [], [], [], []
     for _ in range(C.HORIZON):
         a = act(obs)
         eef.append(obs["robot0_eef_pos"].copy()), grip.append(float(a[3]))
         gap.append(float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1]))
+        turned.append(math.degrees(C.yaw_of(env.object_pose()[1])) % 360)
         obs, *_ = env.step(a)
         if env._check_success():
             break
-    return bool(env._check_success()), np.array(eef), np.array(grip), np.array(gap)
+    return bool(env._check_success()), np.array(eef), np.array(grip), np.array(gap), np.array(turned)
+
+
+def trace_lines(expert, policy, every: int) -> list[str]:
+    """--trace: every `every` steps, the expert's and the policy's hand (mm), grip command and the
+    object's yaw (deg) side by side; each side a (eef T x 3, grip T, yaw T) of its rollout, and a
+    rollout that ended early (lifted) is blank after its last step."""
+    def side(run, t):
+        eef, grip, yaw = run
+        if t >= len(grip):
+            return f"{'':33s}"
+        x, y, z = 1000 * eef[t]
+        return f"{x:+5.0f} {y:+5.0f} {z:5.0f} {grip[t]:+4.1f} {yaw[t]:5.0f}   "
+    lines = [f"{'step':>6s}   {'expert: hand x y z (mm), grip, yaw':33s} | policy: hand x y z (mm), grip, yaw"]
+    for t in range(0, max(len(expert[1]), len(policy[1])), every):
+        lines.append(f"{t:6d}   {side(expert, t)} | {side(policy, t)}")
+    return lines
 
 
 def first_close(grip) -> int | None:
@@ -236,6 +258,8 @@ def main():
                    "in this stage-01 folder (training states) instead of 05's even yaws")
     p.add_argument("--centre", action="store_true", help="with --demos: the demos' yaws, but the object at the "
                    "centre as 05 places it (the xy the demos jittered by up to 1 cm set to 0)")
+    p.add_argument("--trace", type=int, default=0, metavar="K", help="after each rollout, every K steps the expert's "
+                   "and the policy's hand, grip and the object's yaw side by side (e.g. a turn that does not come off)")
     args = p.parse_args()
     torch.set_num_threads(1)
     outcomes, expert = [], []
@@ -275,14 +299,14 @@ def diagnose(path: Path, args, outcomes: list, expert_outcomes: list) -> None:
                                                          + (f", turned {math.degrees(plan.turn):+.0f} deg first" if plan.turn else ""))
             target = None
             if plan is not None:
-                _, e_eef, e_grip, e_gap = rollout(env, expert.act, yaw, lambda: expert.start(plan), xy)
+                _, e_eef, e_grip, e_gap, e_yaw = rollout(env, expert.act, yaw, lambda: expert.start(plan), xy)
                 target = expert.target.copy()
                 expert_outcomes.append((name, close_dynamics(e_eef, e_grip, e_gap, first_close(e_grip))))
             d_yaw, d_xy = rng.normal(0, math.radians(args.yaw_noise)), rng.normal(0, args.xy_noise / 1000, 2)
             read_as = probe.misreading(env, yaw, xy) if probe else (d_yaw, d_xy, None)
             d_yaw, d_xy = read_as[:2]
             policy.reset(0, MisreadPose(env, *read_as) if misread_any else env, yaw)
-            ok, eef, grip, gap = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
+            ok, eef, grip, gap, obj_yaw = rollout(env, lambda o: policy.act([o], [0])[0][0], yaw, xy=xy)
             lifted.setdefault(name, []).append(ok)
             close = first_close(grip)
             dynamics = close_dynamics(eef, grip, gap, close)
@@ -295,6 +319,8 @@ def diagnose(path: Path, args, outcomes: list, expert_outcomes: list) -> None:
             misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off"
                        + (f", as {C.display_name(read_as[2])}" if probe else "") + ")" if misread_any else "")
             print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)
+            if args.trace and plan is not None:
+                print("\n".join(trace_lines((e_eef, e_grip, e_yaw), (eef, grip, obj_yaw), args.trace)), flush=True)
         env.close()
     for name, oks in [*lifted.items(), ("all", sum(lifted.values(), []))]:
         k, n = sum(oks), len(oks)

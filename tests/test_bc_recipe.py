@@ -592,6 +592,21 @@ def test_diagnosis_tells_a_slip_from_a_hand_that_never_rises():
     assert "the expert (1):" in line and line.startswith(" " * 12)
 
 
+def test_trace_sets_the_expert_beside_the_policy_step_by_step():
+    """diagnose_rollouts --trace: every k-th step, the expert's and the policy's hand in mm, grip and the
+    object's yaw on one line; the side whose rollout ended (lifted) is blank after its last step."""
+    tool = diagnosis_tool("diagnose_rollouts")
+    expert = (np.array([[0.1, -0.02, 0.9], [0.1, -0.02, 0.85], [0.11, 0.0, 0.82]]), np.array([1.0, 1.0, -1.0]),
+              np.array([108.0, 108.0, 97.0]))                                        # 3 steps: pushed 11 deg
+    policy = (np.array([[0.1, -0.02, 0.9]] * 5), np.ones(5), np.full(5, 108.0))       # 5 steps, never moves
+    lines = tool.trace_lines(expert, policy, 2)
+    assert len(lines) == 4 and lines[0].split()[0] == "step"                          # header + steps 0, 2, 4
+    left, right = lines[2].split("|")
+    assert left.split() == ["2", "+110", "+0", "820", "-1.0", "97"] and right.split() == ["+100", "-20", "900", "+1.0", "108"]
+    left, right = lines[3].split("|")
+    assert left.split() == ["4"] and right.split()[-1] == "108"
+
+
 def test_top2_margin_is_the_lead_of_the_best_patch():
     """tests/keypoint_shift.top2_margin: per frame and reference, the best patch's cosine similarity
     minus the second best's; planted on one-hot keys where the answer is known."""
