@@ -64,6 +64,8 @@ def parse_args():
     p.add_argument("--dart", type=float, default=0.0, help="DART: std of Gaussian noise added to the executed "
                    "dx, dy, dz while the grip is not closing (action units; 0.1 = 5 mm per step); the recorded label stays the "
                    "expert's clean action")
+    p.add_argument("--dart-turn", action="store_true", help="with --dart: the noise also while the closed gripper "
+                   "turns the object first (it holds nothing then), so the demos show the push corrected")
     p.add_argument("--no-expert-noise", action="store_true", help="the expert's grasp point and approach "
                    "height without jitter (default: jittered by +-2 mm and a few cm of hover)")
     p.add_argument("--steady-plans", type=int, nargs="?", const=C.STEADY_YAWS, default=0, metavar="YAWS",
@@ -87,7 +89,7 @@ def parse_args():
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,
                    noise: bool = True, parts: Path | None = None, budget=None, camera: str = C.DEFAULT_CAMERA,
-                   steady: int = 0):
+                   steady: int = 0, dart_turn: bool = False):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz.
     Each attempt is rehearsed with the camera off (the expert tries its ranked pinches until one
     lifts); only the pinch that lifted is replayed with the camera on and recorded. MuJoCo is
@@ -106,7 +108,9 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         _, changes_before, changes = expert.steady_plans(steady, bar_desc=f"{C.display_name(env.geometry.folder)} plan sweep")
         print(f"{C.display_name(env.geometry.folder)}: over {steady} yaws the rehearsal's first plan that lifts "
               f"changes {changes_before} times, the steady choice {changes} times", flush=True)
-    env.action_noise = dart                                      # DART: the executed actions are perturbed
+    env.action_noise, env.dart_turn = dart, dart_turn            # DART: the executed actions are perturbed
+    if dart_turn:                                                # only then: the default ident stays as it was
+        ident["dart_turn"] = True
     eps, state = C.load_episodes(parts, ident)                   # an interrupted run's episodes, in order
     attempts, t0, replay_s = 0, time.time(), 0.0
     if state:
@@ -171,6 +175,8 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec(camera))))
     if steady:                                                   # only then: the default layout stays as it was
         arrays.update(steady_plans=np.int64(steady), steady_plan=steady_plan)
+    if dart_turn:
+        arrays.update(dart_turn=np.bool_(True))
     return arrays, stats
 
 
@@ -255,6 +261,8 @@ def main():
         if args.export_hdf5 is not None:
             C.export_hdf5(out, folders[:1], args.export_hdf5)
         return
+    if args.dart_turn and not args.dart > 0:
+        raise C.DVKError("--dart-turn widens DART's noise to the turn: give its std too, e.g. --dart 0.1 --dart-turn")
     n_demos = args.demos or preset["demos"]
     image_size = args.image_size or preset["image_size"]
     C.seed_everything(args.seed)
@@ -269,7 +277,7 @@ def main():
         with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
             arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
                                            args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise, parts, budget,
-                                           args.camera, args.steady_plans)
+                                           args.camera, args.steady_plans, args.dart_turn)
         if arrays is None:
             print(f"{C.display_name(folder)}: {C.STOPPED} (episodes so far in {parts})")
             break

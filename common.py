@@ -1134,8 +1134,12 @@ def _grasp_lift_env_class():
             # DART (01 --dart): N(0, action_noise) added to the EXECUTED dx, dy, dz while the grip
             # command is not "close" (the approach, where a policy drifts; noise while the fingers
             # close or lift mostly knocks the object away); the rng restarts from noise_seed at
-            # every reset, so a rehearsal and its replay see the same noise
+            # every reset, so a rehearsal and its replay see the same noise. With dart_turn (01
+            # --dart-turn) also while the expert turns the object with its closed gripper (turning,
+            # set by ScriptedExpert.act): the closed fingers hold nothing then, and a policy that
+            # pushes from a few mm off turns the object part way, a state no clean demo visits
             self.action_noise, self.noise_seed = 0.0, 0
+            self.dart_turn = self.turning = False
             super().__init__(**kwargs)
             self._raise_start_pose()
 
@@ -1214,7 +1218,7 @@ def _grasp_lift_env_class():
             return super()._get_observations(force_update)
 
         def step(self, action):
-            if self.action_noise > 0 and action[3] <= 0:
+            if self.action_noise > 0 and (action[3] <= 0 or self.dart_turn and self.turning):
                 action = np.array(action, dtype=np.float64)
                 action[:3] = np.clip(action[:3] + self._noise_rng.normal(0.0, self.action_noise, 3), -1, 1)
             return super().step(action)
@@ -1667,6 +1671,7 @@ class ScriptedExpert:
         eef = obs["robot0_eef_pos"]
         moved = np.inf if self.prev_eef is None else float(np.linalg.norm(eef - self.prev_eef))
         self.prev_eef = eef.copy()
+        self.env.turning = bool(self.waypoints)          # the env's DART gate (dart_turn) reads it
         if self.waypoints:                   # turning: the closed gripper visits the waypoints
             goal = self.waypoints[0]
             if np.linalg.norm(goal - eef) < 0.008 or (len(self.waypoints) > 1 and moved < 0.0005):

@@ -200,6 +200,8 @@ def test_temporal_ensembling_weights_the_older_predictions_first():
 
 
 def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
+    """DART: the same seed perturbs the hand the same way, another seed otherwise; a closing grip is
+    spared, unless --dart-turn is on and the expert is turning the object (its closed fingers hold nothing)."""
     env = C.make_env("Mug D", render=False)
     try:
         def trajectory(noise, seed, grip=-1.0):
@@ -212,6 +214,11 @@ def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
         clean, a, b, c = trajectory(0, 0), trajectory(0.2, 1), trajectory(0.2, 1), trajectory(0.2, 2)
         assert np.allclose(a, b) and np.linalg.norm(a - clean) > 1e-3 and np.linalg.norm(a - c) > 1e-3
         assert np.allclose(trajectory(0.2, 1, grip=1.0), trajectory(0, 0, grip=1.0))    # closing: no noise
+        env.dart_turn, env.turning = True, False                                        # --dart-turn, not turning
+        assert np.allclose(trajectory(0.2, 1, grip=1.0), trajectory(0, 0, grip=1.0))
+        env.turning = True                                                              # the closed gripper turns
+        turned = trajectory(0.2, 1, grip=1.0)
+        assert np.linalg.norm(turned - trajectory(0, 0, grip=1.0)) > 1e-3 and np.allclose(turned, trajectory(0.2, 1, grip=1.0))
     finally:
         env.close()
 
