@@ -10,6 +10,10 @@ beside the expert's own rollout at the same placement.
     python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s0/policy.pt --objects "Mug D" --rollouts 10 --demos demos
     python tests/diagnose_rollouts.py runs/inter_dvk-mlp_s{0,1,2,3,4}/policy.pt --objects Pan --rollouts 10   # 5 seeds
     python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects Screwdriver --rollouts 10 --trace 5
+    python tests/diagnose_rollouts.py runs/inter_state-mlp_s0/policy.pt --objects Screwdriver --steady-plans 36 --trace 5
+
+--steady-plans [YAWS] makes the expert choose as `01 --steady-plans` did (the same sweep first: minutes
+on the screwdriver), for policies trained on such demos; without it the expert's plan is the rehearsal's.
 
 --trace K prints, after each rollout, every K-th step of the expert's and the policy's hand, grip command and
 the object's yaw side by side: where a turn or an approach parts from the expert's.
@@ -243,6 +247,15 @@ def placements(name: str, n: int, demos: Path | None = None, centre: bool = Fals
     return [(math.degrees(y) % 360, (0.0, 0.0) if centre else tuple(xy)) for y, xy in zip(demo["yaw"][:n], demo["xy"])]
 
 
+def expert_for(env, steady_yaws: int = 0, bar_desc: str | None = None) -> "C.ScriptedExpert":
+    """The expert without noise; with steady_yaws, choosing as 01 --steady-plans did (its sweep over
+    that many even yaws first), so its plan is the one steady-plan demos show."""
+    expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
+    if steady_yaws:
+        expert.steady_plans(steady_yaws, bar_desc=bar_desc)
+    return expert
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("policy", type=Path, nargs="+", help="policy.pt files of 04_train_bc.py (e.g. one per seed): "
@@ -258,6 +271,9 @@ def main():
                    "in this stage-01 folder (training states) instead of 05's even yaws")
     p.add_argument("--centre", action="store_true", help="with --demos: the demos' yaws, but the object at the "
                    "centre as 05 places it (the xy the demos jittered by up to 1 cm set to 0)")
+    p.add_argument("--steady-plans", type=int, nargs="?", const=C.STEADY_YAWS, default=0, metavar="YAWS",
+                   help="the expert plans as 01 --steady-plans did (its sweep over YAWS even yaws first, default "
+                   f"{C.STEADY_YAWS}), so its plan is the one the policy's steady-plan demos show, not the rehearsal's")
     p.add_argument("--trace", type=int, default=0, metavar="K", help="after each rollout, every K steps the expert's "
                    "and the policy's hand, grip and the object's yaw side by side (e.g. a turn that does not come off)")
     args = p.parse_args()
@@ -291,7 +307,7 @@ def diagnose(path: Path, args, outcomes: list, expert_outcomes: list) -> None:
     for name in args.objects:
         env = (C.make_env(name, probe.image_size, render=True, camera=probe.camera) if probe else
                C.make_env(name, meta["camera_image_size"] if vision else 64, render=vision, camera=C.recorded_camera(meta)))
-        expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
+        expert = expert_for(env, args.steady_plans, bar_desc=f"{name} plan sweep")
         policy = C.make_live_policy(model, meta)
         for yaw, xy in placements(name, args.rollouts, args.demos, args.centre):
             plan, _ = expert.plan(math.radians(yaw), xy)

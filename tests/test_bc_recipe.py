@@ -670,3 +670,19 @@ def test_first_frames_rows_map_to_the_demo_frames():
     got = C.rows_to_frames(rows, part).flatten().tolist()                          # T
     assert got == [0, 10, 20, 20, 30, 40, 50, 60, 70, 70, 70]
     assert C.rows_to_frames(rows, dict(episode_starts=starts)) is rows
+
+
+def test_diagnosis_expert_plans_as_the_steady_plan_demos():
+    """diagnose_rollouts --steady-plans: the diagnosis's expert chooses as 01 --steady-plans did. On
+    the screwdriver at yaw 0 the rehearsal pinches as it lies; after the steady sweep over 4 yaws
+    (one turn lifts at all four, tests/test_expert.py) the same expert turns it first, with the
+    plan flagged steady."""
+    tool = diagnosis_tool("diagnose_rollouts")
+    env = C.make_env("Screwdriver", image_size=64, render=False)
+    plan, _ = tool.expert_for(env).plan(0.0)
+    assert plan is not None and plan.turn == 0.0 and not plan.steady
+    expert = tool.expert_for(env, 4)
+    menu, choice = expert.steady
+    plan, _ = expert.plan(0.0)
+    assert plan is not None and plan.steady and plan.turn == menu[choice[0]][2] != 0.0
+    env.close()
