@@ -247,12 +247,19 @@ def placements(name: str, n: int, demos: Path | None = None, centre: bool = Fals
     return [(math.degrees(y) % 360, (0.0, 0.0) if centre else tuple(xy)) for y, xy in zip(demo["yaw"][:n], demo["xy"])]
 
 
+STEADY_CHOICES = {}                   # (object, yaws) -> ScriptedExpert.steady: one sweep for all policies
+
+
 def expert_for(env, steady_yaws: int = 0, bar_desc: str | None = None) -> "C.ScriptedExpert":
     """The expert without noise; with steady_yaws, choosing as 01 --steady-plans did (its sweep over
-    that many even yaws first), so its plan is the one steady-plan demos show."""
+    that many even yaws first, once per object), so its plan is the one steady-plan demos show."""
     expert = C.ScriptedExpert(env, np.random.default_rng(0), noise=False)
     if steady_yaws:
-        expert.steady_plans(steady_yaws, bar_desc=bar_desc)
+        key = (env.object_name, steady_yaws)
+        if key not in STEADY_CHOICES:
+            expert.steady_plans(steady_yaws, bar_desc=bar_desc)
+            STEADY_CHOICES[key] = expert.steady
+        expert.steady = STEADY_CHOICES[key]
     return expert
 
 

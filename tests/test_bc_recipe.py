@@ -676,7 +676,7 @@ def test_diagnosis_expert_plans_as_the_steady_plan_demos():
     """diagnose_rollouts --steady-plans: the diagnosis's expert chooses as 01 --steady-plans did. On
     the screwdriver at yaw 0 the rehearsal pinches as it lies; after the steady sweep over 4 yaws
     (one turn lifts at all four, tests/test_expert.py) the same expert turns it first, with the
-    plan flagged steady."""
+    plan flagged steady; a second policy's expert reuses that sweep."""
     tool = diagnosis_tool("diagnose_rollouts")
     env = C.make_env("Screwdriver", image_size=64, render=False)
     plan, _ = tool.expert_for(env).plan(0.0)
@@ -685,4 +685,5 @@ def test_diagnosis_expert_plans_as_the_steady_plan_demos():
     menu, choice = expert.steady
     plan, _ = expert.plan(0.0)
     assert plan is not None and plan.steady and plan.turn == menu[choice[0]][2] != 0.0
+    assert tool.expert_for(env, 4).steady is expert.steady       # the next policy's expert: no second sweep
     env.close()
