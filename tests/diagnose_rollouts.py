@@ -21,7 +21,10 @@ the object's yaw side by side: where a turn or an approach parts from the expert
 At the end the misses are summed up per object over every policy given (miss_summary): the lifts, the
 misses that closed and those that never closed, each with the median offset of the hand from the
 expert's grasp point along x, y (the closing axis) and z, and the medians at the close of the lifts, of the
-misses that closed and of the expert (the first policy's placements).
+misses that closed and of the expert (the first policy's placements), and the lifts by what became of
+the object's yaw (turn_outcome): left as it lay or turned by the policy where the expert pinched it
+so; where the expert turned it first, the policy's turn came off (within 10 deg of the expert's), went
+part way, did not turn it, or went elsewhere.
 
 --yaw-noise / --xy-noise (state-mlp only) give the policy the object's pose misread by a fixed error per
 rollout, drawn from a normal of that std (deg, mm; per rollout, as a keypoint reading is wrong at a
@@ -188,6 +191,41 @@ def miss_summary(outcomes, expert=()) -> list[str]:
     return lines
 
 
+TURN_CAME_OFF_DEG = 10.0    # a policy's turn "came off" when it leaves the object within this of the expert's yaw
+
+
+def turn_outcome(start_yaw: float, expert_turned: bool, expert_end: float, policy_end: float) -> str:
+    """What became of the object's yaw in a policy's rollout (deg), against the expert's at the same
+    placement: where the expert pinched the object as it lay, whether the policy left it so; where the
+    expert turned it first, whether the policy's turn came off (within TURN_CAME_OFF_DEG of the
+    expert's end yaw), went part way (the same sense, less far), did not turn it, or went elsewhere."""
+    def diff(a, b):
+        return (a - b + 180.0) % 360.0 - 180.0
+    turned, wanted = diff(policy_end, start_yaw), diff(expert_end, start_yaw)
+    if not expert_turned:
+        return "pinch yaw, not turned" if abs(turned) < 5.0 else "pinch yaw, turned by the policy"
+    if abs(diff(policy_end, expert_end)) <= TURN_CAME_OFF_DEG:
+        return "turn yaw, the turn came off"
+    if abs(turned) < 5.0:
+        return "turn yaw, not turned"
+    if turned * wanted > 0 and abs(turned) < abs(wanted):
+        return "turn yaw, turned part way"
+    return "turn yaw, turned the wrong way or too far"
+
+
+def turn_summary(outcomes) -> list[str]:
+    """Per object over every policy: the lifts within each turn_outcome (the outcomes' 6th field)."""
+    lines = []
+    for name in dict.fromkeys(o[0] for o in outcomes if len(o) > 5):
+        mine = [o for o in outcomes if o[0] == name and len(o) > 5]
+        counts = {}
+        for o in mine:
+            counts.setdefault(o[5], []).append(o[1])
+        lines.append(f"{name:>12s}: lifts by what became of the object's yaw: " + "; ".join(
+            f"{label} {sum(oks)}/{len(oks)}" for label, oks in sorted(counts.items())))
+    return lines
+
+
 class MisreadPose:
     """The env as state-mlp reads it, with the object's yaw off by d_yaw (rad) and its xy by d_xy (m)."""
 
@@ -291,7 +329,7 @@ def main():
             print(f"--- {path}", flush=True)
         diagnose(path, args, outcomes, expert if path == args.policy[0] else [])
     print(f"--- over {len(args.policy)} {'policies' if len(args.policy) > 1 else 'policy'}")
-    print("\n".join(miss_summary(outcomes, expert)))
+    print("\n".join(miss_summary(outcomes, expert) + turn_summary(outcomes)))
 
 
 def diagnose(path: Path, args, outcomes: list, expert_outcomes: list) -> None:
@@ -338,7 +376,7 @@ def diagnose(path: Path, args, outcomes: list, expert_outcomes: list) -> None:
                 miss += hand_to_target(eef, target, close)
             miss += dynamics_text(dynamics)
             outcomes.append((name, ok, close is not None, hand_offset(eef, target, close)[1] if target is not None else None,
-                             dynamics))
+                             dynamics) + ((turn_outcome(yaw, bool(plan.turn), e_yaw[-1], obj_yaw[-1]),) if plan is not None else ()))
             misread = (f" (read yaw {math.degrees(d_yaw):+5.1f} deg, xy {1000 * d_xy[0]:+4.1f} {1000 * d_xy[1]:+4.1f} mm off"
                        + (f", as {C.display_name(read_as[2])}" if probe else "") + ")" if misread_any else "")
             print(f"{name:>12s} yaw {yaw:5.1f}: expert {how:32s} | policy {'lifts ' if ok else 'FAILS '} {miss}{misread}", flush=True)

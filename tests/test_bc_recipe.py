@@ -687,3 +687,27 @@ def test_diagnosis_expert_plans_as_the_steady_plan_demos():
     assert plan is not None and plan.steady and plan.turn == menu[choice[0]][2] != 0.0
     assert tool.expert_for(env, 4).steady is expert.steady       # the next policy's expert: no second sweep
     env.close()
+
+
+def test_turn_outcome_sorts_planted_yaws():
+    """diagnose_rollouts.turn_outcome on planted yaws (deg): the expert turned 90 -> 30 (-60); the
+    policy's object ends at 36 (came off, within 10), 60 (part way), 91 (not turned), 150 (the wrong
+    way); across 0/360 too (350 -> 290 by the expert, 295 by the policy); where the expert pinched
+    as it lay, 2 deg of drift is 'not turned' and 20 'turned by the policy'. turn_summary counts the
+    lifts per class."""
+    tool = diagnosis_tool("diagnose_rollouts")
+    sort = tool.turn_outcome
+    assert sort(90, True, 30, 36) == "turn yaw, the turn came off"
+    assert sort(90, True, 30, 60) == "turn yaw, turned part way"
+    assert sort(90, True, 30, 91) == "turn yaw, not turned"
+    assert sort(90, True, 30, 150) == "turn yaw, turned the wrong way or too far"
+    assert sort(350, True, 290, 295) == "turn yaw, the turn came off"
+    assert sort(10, True, 70, 355) == "turn yaw, turned the wrong way or too far"
+    assert sort(0, False, 0, 358) == "pinch yaw, not turned"
+    assert sort(0, False, 0, 20) == "pinch yaw, turned by the policy"
+    outcomes = [("Screwdriver", True, True, None, None, "turn yaw, the turn came off"),
+                ("Screwdriver", False, True, None, None, "turn yaw, the turn came off"),
+                ("Screwdriver", True, True, None, None, "pinch yaw, not turned"),
+                ("Pan", True, True, None, None)]                                  # no yaw outcome: left out
+    (line,) = tool.turn_summary(outcomes)
+    assert "pinch yaw, not turned 1/1" in line and "the turn came off 1/2" in line
