@@ -711,3 +711,21 @@ def test_turn_outcome_sorts_planted_yaws():
                 ("Pan", True, True, None, None)]                                  # no yaw outcome: left out
     (line,) = tool.turn_summary(outcomes)
     assert "pinch yaw, not turned 1/1" in line and "the turn came off 1/2" in line
+
+
+def test_turn_moves_measures_the_object_at_the_last_close():
+    """tests/turn_moves.py on two planted episodes: one pinched as it lay (one close, the object
+    still), one turned first (closed for the push, opened, closed again) whose object was pushed
+    3 cm and 4 cm before its second close: 0 and 5 cm, the turn flagged."""
+    tool = diagnosis_tool("turn_moves")
+    grip = np.array([-1, -1, 1, 1, -1, -1, 1, 1, 1], float)
+    actions = np.zeros((4 + 9, 4))
+    actions[:4, 3] = [-1, -1, 1, 1]
+    actions[4:, 3] = grip
+    pose = np.zeros((13, 7))
+    pose[4 + 4:, :2] = [0.03, 0.04]                        # pushed while the gripper was open again
+    demo = dict(episode_starts=np.array([0, 4]), actions=actions, object_pose=pose, turn_deg=np.array([0.0, 60.0]))
+    moved, turned = tool.moves_at_close(demo)
+    assert np.allclose(moved, [0.0, 0.05]) and list(turned) == [False, True]
+    demo["episode_starts"] = np.array([0, 4, 13])          # 01's bounds, with the end
+    assert np.allclose(tool.moves_at_close(demo)[0], [0.0, 0.05])
