@@ -2539,7 +2539,8 @@ VIT_STATES = {"dvk": "DVK", "dvk_sub": "DVK sub-patch", "cls": "[CLS]", "cls_gem
 KEYPOINT_STATES = ("dvk", "dvk_sub")      # K(I): the paper's patch argmax, or refined between patches
 IMAGE_ENCODERS = {"scratch": "Scratch", "sl": "SL", "dino": "DINO", "r3m": "R3M",     # see pixels
                   "mvp": "MVP", "vc1": "VC-1", "soup": "Soup"}
-PRIVILEGED_STATES = {"state": "State"}      # the simulator's object pose: BC's upper bound, no vision
+PRIVILEGED_STATES = {"state": "State",      # the simulator's object pose: BC's upper bound, no vision
+                     "state_obj": "State-obj"}   # + the hand in the object's frame (object_state(hand=...))
 ENCODERS = {**VIT_STATES, **IMAGE_ENCODERS, **PRIVILEGED_STATES}
 HEADS = {"mlp": "MLP", "rnn": "RNN"}
 ACTION_DIM = 4                   # (dx, dy, dz, grip); PROPRIO_DIM = 9 above
@@ -2607,17 +2608,24 @@ def vit_state_offline(kind: str, features: dict, references) -> torch.Tensor:
     return cls if kind == "cls" else torch.cat([cls, torch.as_tensor(np.asarray(features["gem"], np.float32))], 1)
 
 
-def object_state(object_pose, folder: str, train_folders) -> torch.Tensor:
+def object_state(object_pose, folder: str, train_folders, hand=None) -> torch.Tensor:
     """state-mlp's privileged state from the simulator's object pose (T x 7: xyz + quat wxyz):
     yaw as (sin, cos), xy, and a one-hot of the object over the training objects (all zero for
-    an unseen one): T x (4 + n_train)."""
+    an unseen one): T x (4 + n_train). With hand (T x 3, the eef position; stateobj-mlp) also the
+    hand's offset from the object in the object's frame (x, y along its axes, z up): T x (7 + n_train),
+    so that a grasp of an object moved or turned (after a push) reads as one of the object at rest."""
     pose = np.asarray(object_pose, dtype=np.float64).reshape(-1, 7)
     w, x, y, z = pose[:, 3:].T
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     onehot = np.zeros((len(pose), len(train_folders)))
     if folder in train_folders:
         onehot[:, list(train_folders).index(folder)] = 1.0
-    return torch.as_tensor(np.column_stack([np.sin(yaw), np.cos(yaw), pose[:, :2], onehot]), dtype=torch.float32)
+    cols = [np.sin(yaw), np.cos(yaw), pose[:, :2], onehot]
+    if hand is not None:
+        d = np.asarray(hand, dtype=np.float64).reshape(-1, 3) - pose[:, :3]             # T x 3, world
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        cols.append(np.column_stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]]))
+    return torch.as_tensor(np.column_stack(cols), dtype=torch.float32)
 
 
 class ViTStateEncoder:
@@ -3153,7 +3161,8 @@ def bc_visual_state(name: str, demo, args, refs: dict, resize, train_folders) ->
         if "object_pose" not in demo:
             raise DVKError(f"{args.demos / folder}.npz has no per-frame object_pose (collected before state-mlp "
                            f"existed); recollect it: python 01_collect_demos.py --objects \"{name}\" --force")
-        return object_state(demo["object_pose"], folder, train_folders), None       # T x (4 + n)
+        hand = np.asarray(demo["proprio"])[:, :3] if args.encoder == "state_obj" else None   # eef xyz
+        return object_state(demo["object_pose"], folder, train_folders, hand), None  # T x (4 + n [+ 3])
     if resize:
         return resize_images(demo["images"], resize), None                       # T x S x S x 3
     feat = load_npz(args.features / f"{folder}.npz", command("02_extract_features.py", args.preset, [name],
@@ -3473,6 +3482,7 @@ class LivePolicy:
         self.model, self.vit, self.seq_len = model, vit, model.spec.get("seq_len", 0)
         self.resize = model.image_encoder.resize if model.image_encoder is not None else None
         self.privileged = model.spec["encoder"] in PRIVILEGED_STATES
+        self.object_frame = model.spec["encoder"] == "state_obj"       # + the hand in the object's frame
         self.train_folders = list(train_objects)              # state-mlp's one-hot order
         self.chunk, self.history = model.spec.get("chunk", 1), model.spec.get("history", 1)
         self.history_cols = list(history_columns(model.spec))
@@ -3504,8 +3514,9 @@ class LivePolicy:
     @torch.inference_mode()
     def act(self, obs_list, slots):
         if self.privileged:                                                       # B x (4 + n_train)
-            obs = torch.cat([object_state(np.concatenate(self.envs[i].object_pose()), self.folders[i],
-                                          self.train_folders) for i in slots])
+            obs = torch.cat([object_state(np.concatenate(self.envs[i].object_pose()), self.folders[i], self.train_folders,
+                                          obs_list[j]["robot0_eef_pos"] if self.object_frame else None)
+                             for j, i in enumerate(slots)])
             kp = None
         elif self.first_frame == "only":  # the ViT sees each rollout's first frame, and only that one
             fresh = [j for j, i in enumerate(slots) if self.first[i] is None]

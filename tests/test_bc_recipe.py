@@ -51,6 +51,25 @@ def test_object_state_reads_yaw_xy_and_which_object():
     assert C.object_state(pose, "unseen", ["a", "b", "c"])[0, 4:].tolist() == [0, 0, 0]   # test object: no one-hot
 
 
+def test_object_frame_state_reads_the_hand_as_the_object_sees_it():
+    """stateobj-mlp: the hand 5 cm along world +y and 10 cm above an object turned 90 deg is 5 cm
+    along the object's own x; moved 13 cm and turned a further 60 deg together, hand and object
+    read the same object-frame offset (what a pinch after a push shares with one from the start)."""
+    def pose_at(xy, yaw_deg):
+        a = math.radians(yaw_deg)
+        return np.array([[*xy, 0.9, math.cos(a / 2), 0, 0, math.sin(a / 2)]])
+    st = C.object_state(pose_at((0.01, -0.02), 90), "b", ["a", "b", "c"], hand=[0.01, 0.03, 1.0])
+    assert st.shape == (1, 10)
+    assert st[0, :7].tolist() == pytest.approx([1.0, 0.0, 0.01, -0.02, 0.0, 1.0, 0.0], abs=1e-6)
+    assert st[0, 7:].tolist() == pytest.approx([0.05, 0.0, 0.1], abs=1e-6)
+    rot = math.radians(60)
+    offset = np.array([0.0, 0.05])                                    # the hand from the object, world
+    turned = np.array([[math.cos(rot), -math.sin(rot)], [math.sin(rot), math.cos(rot)]]) @ offset
+    moved = C.object_state(pose_at((0.14, -0.02), 150), "b", ["a", "b", "c"], hand=[0.14 + turned[0], -0.02 + turned[1], 1.0])
+    assert moved[0, 7:].tolist() == pytest.approx(st[0, 7:].tolist(), abs=1e-6)
+    assert moved[0, 2:4].tolist() != pytest.approx(st[0, 2:4].tolist())   # the absolute pose did move
+
+
 def test_misread_pose_shifts_the_yaw_and_xy_state_mlp_reads():
     """tests/diagnose_rollouts.py --yaw-noise / --xy-noise: the pose of a real placed object, read
     through MisreadPose, gives object_state the yaw + d_yaw and the xy + d_xy, and the sim is untouched."""
