@@ -4,6 +4,7 @@ the seeds both ran, with Newcombe's interval (a gap is a lead only where it excl
 
     python tests/compare_arms.py results/comparison60_first0/inter_dvk-mlp.json results/comparison60_first0_wd0.1/inter_dvk-mlp.json
     python tests/compare_arms.py BASE.json ARM.json --seeds 3 4            # the seeds added later, alone
+    python tests/compare_arms.py BASE.json+BASE_s34.json ARM.json+ARM_s34.json   # seeds 0-2 and 3-4 pooled
 
 05 --merge compares methods within one results folder; the arms of one method (04 flags) live in
 folders of their own, hence this tool. A diagnosis tool, not a test.
@@ -20,12 +21,19 @@ import common as C  # noqa: E402
 
 
 def lifts(path: Path) -> dict:
-    """{seed: {object name: (lifts, rollouts)}} of a 05 results JSON."""
-    d = C.load_json(path, C.rerun_05(path))
+    """{seed: {object name: (lifts, rollouts)}} of a 05 results JSON, or of several joined by '+' (one
+    arm's seeds evaluated into separate folders, e.g. seeds 3-4 added later); a seed in two is an error."""
     out = {}
-    for e in d["objects"].values():
-        for s, rs in e.get("seeds", {}).items():              # an object no seed rolled out has none
-            out.setdefault(int(s), {})[e["name"]] = (sum(bool(r["success"]) for r in rs), len(rs))
+    for part in str(path).split("+"):
+        d = C.load_json(Path(part), C.rerun_05(Path(part)))
+        mine = {}
+        for e in d["objects"].values():
+            for s, rs in e.get("seeds", {}).items():          # an object no seed rolled out has none
+                mine.setdefault(int(s), {})[e["name"]] = (sum(bool(r["success"]) for r in rs), len(rs))
+        if set(mine) & set(out):
+            raise C.DVKError(f"{path}: seed(s) {sorted(set(mine) & set(out))} in more than one of its files; "
+                             f"join only files of disjoint seeds")
+        out.update(mine)
     return out
 
 

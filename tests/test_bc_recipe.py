@@ -652,7 +652,7 @@ def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     """tests/compare_arms.py: lifts per seed and object from 05's JSON; the gap to the base arm is taken
     over the seeds and objects both ran only (planted: the base's extra seed 2, its extra object and an
     object it never rolled out are left out) with Newcombe's interval; --seeds narrows the seeds further
-    (a seed only one arm ran is a one-line error)."""
+    (a seed only one arm ran is a one-line error); files joined by '+' pool one arm's disjoint seeds."""
     tool = diagnosis_tool("compare_arms")
 
     def results(path, seeds, extra=False):                           # {seed: lifts of 10} for one object
@@ -672,6 +672,10 @@ def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     out = run("tests/compare_arms.py", base, arm, "--seeds", 1, 2).stdout          # seed 1 alone: both ran it
     assert "8/10 = 80%" in out and "4/10 = 40%" in out and "(seeds 1)" in out, out
     assert "share no seed" in user_error("tests/compare_arms.py", base, arm, "--seeds", 2)
+    later = results(tmp_path / "arm_s2.json", {2: 3})                             # seed 2 evaluated apart
+    out = run("tests/compare_arms.py", base, f"{arm}+{later}").stdout             # joined: seeds 0-2 of both
+    assert "17/30 = 57%" in out and "16/30 = 53%" in out and "(seeds 0, 1, 2)" in out and "s2: 3" in out, out
+    assert "more than one of its files" in user_error("tests/compare_arms.py", base, f"{arm}+{arm}")
 
 
 def test_first_frames_rows_map_to_the_demo_frames():
