@@ -20,6 +20,7 @@ Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objec
     python 05_evaluate.py --preset paper --benchmark intra          # folds 0..3: runs/intra<k>_dvk-mlp_s<seed>
     python 05_evaluate.py --expert --objects "Mug D" --rollouts 50  # the scripted expert through this harness
     python 05_evaluate.py --methods state-mlp --no-test --rollouts 20  # BC's upper bound on the training objects
+    python 05_evaluate.py --methods state-mlp --no-test --ensemble-m 0.01  # chunked policies under ACT's m
     python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
     python 05_evaluate.py --preset cpu --envs 8 --workers --pipeline  # envs in 8 processes, stepping in parallel
     python 05_evaluate.py --preset cpu --rollouts 20 --train-rollouts 10  # issue 12: 20 per test object, 10 per training one
@@ -72,6 +73,8 @@ def parse_args():
                    "the cores (measured: a busy core stalls every parallel op, batch-4 ViT 69 ms vs 515 ms)")
     p.add_argument("--methods", nargs="+", default=["dvk-mlp"], help="method ids as 04 names its runs "
                    "(<encoder>-<head>: dvk-mlp, scratch-mlp, scratch-rnn, cls-mlp, clsgem-mlp, dvk-mlp-M25m12, ...)")
+    p.add_argument("--ensemble-m", type=float, help="action chunks: temporal-ensembling weight m of exp(-m i), "
+                   f"i = 0 the oldest prediction (default {C.LivePolicy.ENSEMBLE_M}; 0 alike, < 0 the newest first)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="folder of runs/<name>/policy.pt")
     p.add_argument("--references", type=Path, help="check the policies were trained on this references.npz")
     p.add_argument("--results", type=Path, help="output folder; default results/ (tiny: results/tiny/, git-ignored)")
@@ -157,7 +160,7 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
                     policy = C.ExpertPolicy(envs)
                 else:
                     C.set_matmul_dtype(policies[s][1].get("matmul_dtype", C.MATMUL_DTYPE_DEFAULT))
-                    policy = C.make_live_policy(*policies[s], vit_cache)
+                    policy = C.make_live_policy(*policies[s], vit_cache, args.ensemble_m)
                 for c in range(0, len(js), n_env):
                     batch, t0 = js[c:c + n_env], time.time()
                     vit0 = sum(e.seconds for e in vit_cache.values())
@@ -193,7 +196,9 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     header = dict(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
                   rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
                   **({"train_rollouts": cfg["train_rollouts"]} if cfg["train_rollouts"] != cfg["rollouts"] else {}))
-    config = {k: cfg[k] for k in ("rollouts", "horizon")}
+    m = cfg.get("ensemble_m", args.ensemble_m)     # another m rolls other rollouts: kept apart from the default's (absent key)
+    header.update({"ensemble_m": m} if m is not None and m != C.LivePolicy.ENSEMBLE_M else {})
+    config = {k: header[k] for k in ("rollouts", "horizon", "ensemble_m") if k in header}
 
     # 2. the plan: groups (folds), their policies and objects; unknown names fail here (--merge: none)
     plan = []

@@ -3475,10 +3475,13 @@ class LivePolicy:
     state per env slot and, as robomimic's rollouts, restarts it every seq_len steps (it was trained
     on windows of seq_len steps from a zero state). An MLP with action chunks (K actions per call)
     executes, as ACT's temporal ensembling, the weighted mean of every chunk's prediction for the
-    current step, weights exp(-ENSEMBLE_M * age) with the oldest prediction first."""
+    current step, weights exp(-m * i) over its predictions i = 0 (oldest), 1, ... (m = ENSEMBLE_M
+    unless given: 0 weights them alike, m < 0 favours the newest, m = -50 is about the newest alone)."""
     ENSEMBLE_M = 0.1
 
-    def __init__(self, model: BCPolicy, vit: ViTStateEncoder | None = None, train_objects=()):
+    def __init__(self, model: BCPolicy, vit: ViTStateEncoder | None = None, train_objects=(),
+                 ensemble_m: float | None = None):
+        self.ensemble_m = self.ENSEMBLE_M if ensemble_m is None else float(ensemble_m)
         self.model, self.vit, self.seq_len = model, vit, model.spec.get("seq_len", 0)
         self.resize = model.image_encoder.resize if model.image_encoder is not None else None
         self.privileged = model.spec["encoder"] in PRIVILEGED_STATES
@@ -3506,7 +3509,9 @@ class LivePolicy:
             self.chunks[i] = [(t, c) for t, c in self.chunks[i] if self.count[i] - t < self.chunk]
             self.chunks[i].append((self.count[i], a[j]))
             preds = torch.stack([c[self.count[i] - t] for t, c in self.chunks[i]])        # n x 4 (oldest first)
-            w = torch.exp(-self.ENSEMBLE_M * torch.arange(len(preds), dtype=torch.float32))
+            age = torch.arange(len(preds), dtype=torch.float32)                         # 0 = oldest
+            # m < 0: shifted so the newest weighs 1 and none overflows (the same ratios)
+            w = torch.exp(-self.ensemble_m * (age if self.ensemble_m >= 0 else age - (len(preds) - 1)))
             out.append((w[:, None] * preds).sum(0) / w.sum())
             self.count[i] += 1
         return torch.stack(out)
@@ -3567,9 +3572,11 @@ class LivePolicy:
         return a.numpy(), None if kp is None else kp.numpy()
 
 
-def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None) -> LivePolicy:
+def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None,
+                     ensemble_m: float | None = None) -> LivePolicy:
     """The LivePolicy of a loaded policy.pt; frozen-ViT encoders are shared through `cache`
-    (one ViT in memory for every seed/method with the same backbone and references)."""
+    (one ViT in memory for every seed/method with the same backbone and references); ensemble_m:
+    the chunks' temporal-ensembling weight (None: LivePolicy.ENSEMBLE_M)."""
     vit = None
     if model.spec["encoder"] in VIT_STATES:
         # the dtype stage 02 computed the training features in: the live K(I) then equals 04's
@@ -3582,7 +3589,7 @@ def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None) -> 
             cache[key] = ViTStateEncoder(model.spec["encoder"], meta["backbone"], meta["references"].numpy(),
                                          meta["vit_image_size"], dtype=dtype)
         vit = cache[key]
-    return LivePolicy(model, vit, meta.get("train_objects", []))
+    return LivePolicy(model, vit, meta.get("train_objects", []), ensemble_m)
 
 
 class ExpertPolicy:
@@ -4331,9 +4338,9 @@ def rollout_stride(n: int, n_train: int | None) -> int:
 
 
 def saved_settings(json_path: Path, args, cfg: dict) -> dict:
-    """--merge: R, R_train, the horizon and the seeds of the results it merges (the JSON, else the
-    newest part), not the preset's: merged under other settings, none of their rollouts would count.
-    A flag that contradicts them fails."""
+    """--merge: R, R_train, the horizon, the seeds and the chunks' ensembling m of the results it
+    merges (the JSON, else the newest part), not the preset's: merged under other settings, none of
+    their rollouts would count. A flag that contradicts them fails."""
     parts = part_files(json_path)
     src = json_path if json_path.exists() else (parts[-1] if parts else None)
     if src is None:
@@ -4341,8 +4348,8 @@ def saved_settings(json_path: Path, args, cfg: dict) -> dict:
     saved = load_json(src, rerun_05(src))
     saved.setdefault("train_rollouts", saved.get("rollouts"))
     cfg = dict(cfg)
-    for k in ("rollouts", "train_rollouts", "horizon", "seeds"):
-        given = getattr(args, k)
+    for k in ("rollouts", "train_rollouts", "horizon", "seeds", "ensemble_m"):
+        given = getattr(args, k, None)
         if k != "seeds" and given is not None and saved.get(k) is not None and given != saved[k]:
             raise DVKError(f"{src} holds --{k.replace('_', '-')} {saved[k]}, not {given}: leave the flag out "
                              f"to merge it, or rerun 05 without --merge to evaluate with {given}")

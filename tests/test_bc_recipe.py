@@ -218,6 +218,20 @@ def test_temporal_ensembling_weights_the_older_predictions_first():
     assert second[0, 0].item() == pytest.approx((2.0 + w * 5.0) / (1 + w))
 
 
+@pytest.mark.parametrize("m, expected", [(0.0, [1.0, 3.5, 6.0]), (-50.0, [1.0, 5.0, 9.0]),
+                                         (50.0, [1.0, 2.0, 3.0])])
+def test_ensembling_weight_m_alike_newest_or_oldest(m, expected):
+    """05 --ensemble-m: m = 0 averages every chunk's prediction for the step, a large negative m
+    executes the newest chunk's, a large positive one the oldest's (open loop on one chunk)."""
+    spec = dict(encoder="state", head="mlp", hidden=[8], state_dim=2, chunk=3)
+    pol = C.LivePolicy(C.BCPolicy(spec), ensemble_m=m)
+    pol.count[0], pol.chunks[0] = 0, []
+    chunks = [[1.0, 2.0, 3.0], [5.0, 6.0, 7.0], [9.0, 10.0, 11.0]]     # predicted at steps 0, 1, 2
+    got = [pol.ensemble(torch.tensor([[[v] * 4 for v in c]]), [0])[0, 0].item() for c in chunks]
+    assert got == pytest.approx(expected, abs=1e-6)        # step 2: 3.0, 6.0 and 9.0 predicted for it
+    assert C.LivePolicy(C.BCPolicy(spec)).ensemble_m == C.LivePolicy.ENSEMBLE_M
+
+
 def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
     """DART: the same seed perturbs the hand the same way, another seed otherwise; a closing grip is
     spared, unless --dart-turn is on and the expert is turning the object (its closed fingers hold nothing)."""
