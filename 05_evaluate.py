@@ -75,6 +75,8 @@ def parse_args():
                    "(<encoder>-<head>: dvk-mlp, scratch-mlp, scratch-rnn, cls-mlp, clsgem-mlp, dvk-mlp-M25m12, ...)")
     p.add_argument("--ensemble-m", type=float, help="action chunks: temporal-ensembling weight m of exp(-m i), "
                    f"i = 0 the oldest prediction (default {C.LivePolicy.ENSEMBLE_M}; 0 alike, < 0 the newest first)")
+    p.add_argument("--smooth", type=float, help="low-pass the executed hand motion, a_t <- b a_(t-1) + (1 - b) a_t "
+                   "(0 <= b < 1; default 0: off)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="folder of runs/<name>/policy.pt")
     p.add_argument("--references", type=Path, help="check the policies were trained on this references.npz")
     p.add_argument("--results", type=Path, help="output folder; default results/ (tiny: results/tiny/, git-ignored)")
@@ -89,6 +91,8 @@ def parse_args():
     p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables, "
                    "under the R, R_train, horizon and seeds they were run with")
     args = p.parse_args()
+    if args.smooth is not None and not 0 <= args.smooth < 1:
+        p.error(f"--smooth {args.smooth}: the low-pass weight b must be in [0, 1)")
     args.results = args.results or C.default_results(args.preset)
     return args
 
@@ -160,7 +164,7 @@ def evaluate_object(folder, args, cfg, policies, todo, part, key, info, budget):
                     policy = C.ExpertPolicy(envs)
                 else:
                     C.set_matmul_dtype(policies[s][1].get("matmul_dtype", C.MATMUL_DTYPE_DEFAULT))
-                    policy = C.make_live_policy(*policies[s], vit_cache, args.ensemble_m)
+                    policy = C.make_live_policy(*policies[s], vit_cache, args.ensemble_m, args.smooth)
                 for c in range(0, len(js), n_env):
                     batch, t0 = js[c:c + n_env], time.time()
                     vit0 = sum(e.seconds for e in vit_cache.values())
@@ -196,9 +200,10 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     header = dict(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
                   rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
                   **({"train_rollouts": cfg["train_rollouts"]} if cfg["train_rollouts"] != cfg["rollouts"] else {}))
-    m = cfg.get("ensemble_m", args.ensemble_m)     # another m rolls other rollouts: kept apart from the default's (absent key)
-    header.update({"ensemble_m": m} if m is not None and m != C.LivePolicy.ENSEMBLE_M else {})
-    config = {k: header[k] for k in ("rollouts", "horizon", "ensemble_m") if k in header}
+    for k, default in (("ensemble_m", C.LivePolicy.ENSEMBLE_M), ("smooth", 0.0)):   # other rollouts: kept apart
+        v = cfg.get(k, getattr(args, k))                                            # from the default's (no key)
+        header.update({k: v} if v is not None and v != default else {})
+    config = {k: header[k] for k in ("rollouts", "horizon", "ensemble_m", "smooth") if k in header}
 
     # 2. the plan: groups (folds), their policies and objects; unknown names fail here (--merge: none)
     plan = []

@@ -3476,12 +3476,15 @@ class LivePolicy:
     on windows of seq_len steps from a zero state). An MLP with action chunks (K actions per call)
     executes, as ACT's temporal ensembling, the weighted mean of every chunk's prediction for the
     current step, weights exp(-m * i) over its predictions i = 0 (oldest), 1, ... (m = ENSEMBLE_M
-    unless given: 0 weights them alike, m < 0 favours the newest, m = -50 is about the newest alone)."""
+    unless given: 0 weights them alike, m < 0 favours the newest, m = -50 is about the newest alone).
+    smooth = b > 0 low-passes the executed hand motion instead, a_t <- b a_(t-1) + (1 - b) a_t (the
+    grip untouched): the ensembling's averaging over recent states without chunks."""
     ENSEMBLE_M = 0.1
 
     def __init__(self, model: BCPolicy, vit: ViTStateEncoder | None = None, train_objects=(),
-                 ensemble_m: float | None = None):
+                 ensemble_m: float | None = None, smooth: float | None = None):
         self.ensemble_m = self.ENSEMBLE_M if ensemble_m is None else float(ensemble_m)
+        self.smooth, self.last_hand = float(smooth or 0.0), {}
         self.model, self.vit, self.seq_len = model, vit, model.spec.get("seq_len", 0)
         self.resize = model.image_encoder.resize if model.image_encoder is not None else None
         self.privileged = model.spec["encoder"] in PRIVILEGED_STATES
@@ -3494,7 +3497,7 @@ class LivePolicy:
 
     def reset(self, slot, env, yaw):
         self.state[slot], self.count[slot], self.envs[slot], self.chunks[slot] = None, 0, env, []
-        self.first[slot] = None                               # this rollout's first visual state (--first-frame)
+        self.first[slot], self.last_hand[slot] = None, None   # this rollout's first visual state (--first-frame)
         self.past[slot] = []                                  # this rollout's earlier proprio (--history)
         if self.privileged:
             self.folders = {**getattr(self, "folders", {}), slot: env.geometry.folder}
@@ -3515,6 +3518,15 @@ class LivePolicy:
             out.append((w[:, None] * preds).sum(0) / w.sum())
             self.count[i] += 1
         return torch.stack(out)
+
+    def low_pass(self, a, slots) -> torch.Tensor:
+        """B x 4 -> B x 4: each slot's hand motion (a[:, :3]) low-passed over its rollout, the grip as given."""
+        a = a.clone()
+        for j, i in enumerate(slots):
+            if self.last_hand.get(i) is not None:
+                a[j, :3] = self.smooth * self.last_hand[i] + (1 - self.smooth) * a[j, :3]
+            self.last_hand[i] = a[j, :3].clone()
+        return a
 
     @torch.inference_mode()
     def act(self, obs_list, slots):
@@ -3565,6 +3577,8 @@ class LivePolicy:
         if a.dim() == 3:
             a = self.ensemble(a, slots)
         a = a.clamp(-1, 1)
+        if self.smooth:
+            a = self.low_pass(a, slots)
         # robosuite's Panda gripper moves by 0.2 * sign(grip) every step, so any small non-zero
         # regression output would drift it shut (or open) on the way to the object; the expert's
         # grip commands are -1 / 0 / +1, and so are the policy's after rounding.
@@ -3573,10 +3587,10 @@ class LivePolicy:
 
 
 def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None,
-                     ensemble_m: float | None = None) -> LivePolicy:
+                     ensemble_m: float | None = None, smooth: float | None = None) -> LivePolicy:
     """The LivePolicy of a loaded policy.pt; frozen-ViT encoders are shared through `cache`
     (one ViT in memory for every seed/method with the same backbone and references); ensemble_m:
-    the chunks' temporal-ensembling weight (None: LivePolicy.ENSEMBLE_M)."""
+    the chunks' temporal-ensembling weight (None: LivePolicy.ENSEMBLE_M); smooth: the hand's low-pass."""
     vit = None
     if model.spec["encoder"] in VIT_STATES:
         # the dtype stage 02 computed the training features in: the live K(I) then equals 04's
@@ -3589,7 +3603,7 @@ def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None,
             cache[key] = ViTStateEncoder(model.spec["encoder"], meta["backbone"], meta["references"].numpy(),
                                          meta["vit_image_size"], dtype=dtype)
         vit = cache[key]
-    return LivePolicy(model, vit, meta.get("train_objects", []), ensemble_m)
+    return LivePolicy(model, vit, meta.get("train_objects", []), ensemble_m, smooth)
 
 
 class ExpertPolicy:
@@ -4338,7 +4352,7 @@ def rollout_stride(n: int, n_train: int | None) -> int:
 
 
 def saved_settings(json_path: Path, args, cfg: dict) -> dict:
-    """--merge: R, R_train, the horizon, the seeds and the chunks' ensembling m of the results it
+    """--merge: R, R_train, the horizon, the seeds, the chunks' ensembling m and the smoothing of the results it
     merges (the JSON, else the newest part), not the preset's: merged under other settings, none of
     their rollouts would count. A flag that contradicts them fails."""
     parts = part_files(json_path)
@@ -4348,7 +4362,7 @@ def saved_settings(json_path: Path, args, cfg: dict) -> dict:
     saved = load_json(src, rerun_05(src))
     saved.setdefault("train_rollouts", saved.get("rollouts"))
     cfg = dict(cfg)
-    for k in ("rollouts", "train_rollouts", "horizon", "seeds", "ensemble_m"):
+    for k in ("rollouts", "train_rollouts", "horizon", "seeds", "ensemble_m", "smooth"):
         given = getattr(args, k, None)
         if k != "seeds" and given is not None and saved.get(k) is not None and given != saved[k]:
             raise DVKError(f"{src} holds --{k.replace('_', '-')} {saved[k]}, not {given}: leave the flag out "

@@ -232,6 +232,24 @@ def test_ensembling_weight_m_alike_newest_or_oldest(m, expected):
     assert C.LivePolicy(C.BCPolicy(spec)).ensemble_m == C.LivePolicy.ENSEMBLE_M
 
 
+def test_low_pass_smooths_the_hand_per_rollout_and_spares_the_grip():
+    """05 --smooth b: the executed hand motion is b * the last one + (1 - b) * the policy's, per env
+    slot; the grip passes as given, and a new rollout (reset) starts from the policy's own action."""
+    pol = C.LivePolicy(C.BCPolicy(dict(encoder="state", head="mlp", hidden=[8], state_dim=2)), smooth=0.75)
+    env = C.make_env("Mug D", render=False)
+    for slot in (0, 1):
+        pol.reset(slot, env, 0.0)
+    steps = [torch.tensor([[1.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, -1.0]]),
+             torch.tensor([[0.0, 1.0, 1.0, -1.0], [0.5, 0.5, 0.5, 1.0]])]
+    first, second = (pol.low_pass(a, [0, 1]) for a in steps)
+    assert torch.equal(first, steps[0])                                  # nothing to smooth against yet
+    assert second[0].tolist() == pytest.approx([0.75, 0.25, -0.5, -1.0])  # 0.75 * last + 0.25 * new; grip as given
+    assert second[1].tolist() == pytest.approx([0.125, 0.125, 0.125, 1.0])
+    pol.reset(0, env, 0.0)
+    assert torch.equal(pol.low_pass(steps[1], [0])[0], steps[1][0])     # a new rollout: no memory
+    env.close()
+
+
 def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
     """DART: the same seed perturbs the hand the same way, another seed otherwise; a closing grip is
     spared, unless --dart-turn is on and the expert is turning the object (its closed fingers hold nothing)."""
