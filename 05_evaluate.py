@@ -89,7 +89,7 @@ def parse_args():
     C.add_shard_args(p, "rollouts (object x seed x yaw; each shard writes results/<stem>.parts/, merged into the tables)",
                      "rollouts")
     p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables, "
-                   "under the R, R_train, horizon and seeds they were run with")
+                   "under the R, R_train, horizon, seeds, --ensemble-m and --smooth they were run with")
     args = p.parse_args()
     if args.smooth is not None and not 0 <= args.smooth < 1:
         p.error(f"--smooth {args.smooth}: the low-pass weight b must be in [0, 1)")

@@ -3478,7 +3478,7 @@ class LivePolicy:
     current step, weights exp(-m * i) over its predictions i = 0 (oldest), 1, ... (m = ENSEMBLE_M
     unless given: 0 weights them alike, m < 0 favours the newest, m = -50 is about the newest alone).
     smooth = b > 0 low-passes the executed hand motion instead, a_t <- b a_(t-1) + (1 - b) a_t (the
-    grip untouched): the ensembling's averaging over recent states without chunks."""
+    grip untouched), a filter on the executed motion (measured, README: not what the ensembling buys)."""
     ENSEMBLE_M = 0.1
 
     def __init__(self, model: BCPolicy, vit: ViTStateEncoder | None = None, train_objects=(),
