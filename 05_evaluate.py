@@ -21,6 +21,7 @@ Fig. 4 (per-method deltas to DVK-MLP) and Fig. 5 (box plot over the unseen objec
     python 05_evaluate.py --expert --objects "Mug D" --rollouts 50  # the scripted expert through this harness
     python 05_evaluate.py --methods state-mlp --no-test --rollouts 20  # BC's upper bound on the training objects
     python 05_evaluate.py --methods state-mlp --no-test --ensemble-m 0.01  # chunked policies under ACT's m
+    python 05_evaluate.py --methods state-mlp --no-test --ensemble 0 1 2   # three seeds as one policy, actions averaged
     python 05_evaluate.py --preset tiny --envs 1                    # one env at a time (for the timing)
     python 05_evaluate.py --preset cpu --envs 8 --workers --pipeline  # envs in 8 processes, stepping in parallel
     python 05_evaluate.py --preset cpu --rollouts 20 --train-rollouts 10  # issue 12: 20 per test object, 10 per training one
@@ -77,6 +78,8 @@ def parse_args():
                    f"i = 0 the oldest prediction (default {C.LivePolicy.ENSEMBLE_M}; 0 alike, < 0 the newest first)")
     p.add_argument("--smooth", type=float, help="low-pass the executed hand motion, a_t <- b a_(t-1) + (1 - b) a_t "
                    "(0 <= b < 1; default 0: off)")
+    p.add_argument("--ensemble", type=int, nargs="+", help="these seeds' policies act as ONE policy, the mean of their "
+                   "actions (common.SeedEnsemble); its rollouts are filed under the first seed (instead of --seeds)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="folder of runs/<name>/policy.pt")
     p.add_argument("--references", type=Path, help="check the policies were trained on this references.npz")
     p.add_argument("--results", type=Path, help="output folder; default results/ (tiny: results/tiny/, git-ignored)")
@@ -89,8 +92,10 @@ def parse_args():
     C.add_shard_args(p, "rollouts (object x seed x yaw; each shard writes results/<stem>.parts/, merged into the tables)",
                      "rollouts")
     p.add_argument("--merge", action="store_true", help="run nothing: merge the shards' rollouts so far into the tables, "
-                   "under the R, R_train, horizon, seeds, --ensemble-m and --smooth they were run with")
+                   "under the R, R_train, horizon, seeds, --ensemble-m, --smooth and --ensemble they were run with")
     args = p.parse_args()
+    if args.ensemble and args.seeds:
+        p.error("--ensemble names the seeds it averages: leave --seeds out")
     if args.smooth is not None and not 0 <= args.smooth < 1:
         p.error(f"--smooth {args.smooth}: the low-pass weight b must be in [0, 1)")
     args.results = args.results or C.default_results(args.preset)
@@ -200,15 +205,18 @@ def evaluate_method(args, cfg, method, out, ceiling, budget) -> Path:
     header = dict(benchmark=bench, method="expert" if args.expert else method, preset=args.preset,
                   rollouts=cfg["rollouts"], horizon=cfg["horizon"], seeds=cfg["seeds"],
                   **({"train_rollouts": cfg["train_rollouts"]} if cfg["train_rollouts"] != cfg["rollouts"] else {}))
-    for k, default in (("ensemble_m", C.LivePolicy.ENSEMBLE_M), ("smooth", 0.0)):   # other rollouts: kept apart
+    for k, default in (("ensemble_m", C.LivePolicy.ENSEMBLE_M), ("smooth", 0.0), ("ensemble", None)):   # kept apart
         v = cfg.get(k, getattr(args, k))                                            # from the default's (no key)
         header.update({k: v} if v is not None and v != default else {})
-    config = {k: header[k] for k in ("rollouts", "horizon", "ensemble_m", "smooth") if k in header}
+    config = {k: header[k] for k in ("rollouts", "horizon", "ensemble_m", "smooth", "ensemble") if k in header}
 
     # 2. the plan: groups (folds), their policies and objects; unknown names fail here (--merge: none)
     plan = []
     for g in [] if args.merge else groups_of(args, method):
         policies = {} if args.expert else load_seed_policies(args, g, cfg["seeds"])
+        if header.get("ensemble"):                   # the seeds as one policy, filed under the first
+            ens = C.SeedEnsemble([load_seed_policies(args, g, [s])[s] for s in header["ensemble"]])
+            policies = {cfg["seeds"][0]: (ens, ens.meta)}
         train = g.get("train") or ([] if args.no_train else next(iter(policies.values()))[1]["train_objects"])
         for role, names in (("train", train), ("test", g["test"])):
             for name in names:
@@ -277,6 +285,8 @@ def main():
     C.rollout_stride(cfg["rollouts"], cfg["train_rollouts"])     # R_train must divide R: fails here, before any work
     if args.expert:
         cfg["seeds"] = [0]
+    if args.ensemble:
+        cfg["seeds"] = args.ensemble[:1]
     if args.pipeline and not args.workers:
         raise C.DVKError("--pipeline alternates worker processes: add --workers")
     if cfg["rollouts"] < 1 or cfg["horizon"] < 1 or args.envs < 1:

@@ -3606,6 +3606,35 @@ def make_live_policy(model: BCPolicy, meta: dict, cache: dict | None = None,
     return LivePolicy(model, vit, meta.get("train_objects", []), ensemble_m, smooth)
 
 
+class SeedEnsemble:
+    """Several seeds' MLP policies of one recipe as ONE policy (05 --ensemble): each step's action is
+    the mean of the members' (B x 4, or B x K x 4 chunks before LivePolicy's temporal ensembling and
+    the grip's rounding, so the grip is their majority). The chunks' gain was measured to be the
+    averaging of several predictions for a step (README 'The screwdriver's turn'); this averages
+    independently trained models' instead. Members must read the same input: the same spec but for
+    the weights, the same references, training objects and dtypes."""
+    SAME = ("encoder", "backbone", "references_digest", "vit_image_size", "vit_dtype", "train_objects",
+            "matmul_dtype", "camera_image_size", "camera")
+
+    def __init__(self, members: list[tuple["BCPolicy", dict]]):
+        (model0, meta0), specs = members[0], [m.spec for m, _ in members]
+        if model0.spec["head"] != "mlp":
+            raise DVKError(f"--ensemble averages MLP heads; {model0.spec['head']} keeps a state per member")
+        for (m, meta), seed in zip(members, range(len(members))):
+            strip = lambda s: {k: v for k, v in s.items() if k not in ("seed", "weights")}
+            diff = [k for k in self.SAME if meta.get(k) != meta0.get(k)] + (["spec"] if strip(m.spec) != strip(specs[0]) else [])
+            if diff:
+                raise DVKError(f"--ensemble: member {seed} differs from the first in {', '.join(diff)}; "
+                               f"ensemble seeds of one recipe (one --runs folder)")
+        self.models, self.spec, self.image_encoder = [m for m, _ in members], model0.spec, model0.image_encoder
+        digests = [meta["record"]["digest"] for _, meta in members]
+        self.meta = dict(meta0, record=dict(meta0["record"], digest=hashlib.sha1(" ".join(digests).encode()).hexdigest()[:12],
+                                             epoch=[meta["record"]["epoch"] for _, meta in members], members=digests))
+
+    def act(self, obs, proprio, state=None):             # B x ... -> B x 4 (or B x K x 4): the members' mean
+        return torch.stack([m.act(obs, proprio)[0] for m in self.models]).mean(0), None
+
+
 class ExpertPolicy:
     """The scripted expert as the policy (noise off, up to `tries` rehearsed grasps, as the ceiling
     sweep of 01_collect_demos.py --ceiling): before each rollout it rehearses in the rollout's own
@@ -4352,7 +4381,7 @@ def rollout_stride(n: int, n_train: int | None) -> int:
 
 
 def saved_settings(json_path: Path, args, cfg: dict) -> dict:
-    """--merge: R, R_train, the horizon, the seeds, the chunks' ensembling m and the smoothing of the results it
+    """--merge: R, R_train, the horizon, the seeds, the chunks' ensembling m, the smoothing and --ensemble of the results it
     merges (the JSON, else the newest part), not the preset's: merged under other settings, none of
     their rollouts would count. A flag that contradicts them fails."""
     parts = part_files(json_path)
@@ -4362,7 +4391,7 @@ def saved_settings(json_path: Path, args, cfg: dict) -> dict:
     saved = load_json(src, rerun_05(src))
     saved.setdefault("train_rollouts", saved.get("rollouts"))
     cfg = dict(cfg)
-    for k in ("rollouts", "train_rollouts", "horizon", "seeds", "ensemble_m", "smooth"):
+    for k in ("rollouts", "train_rollouts", "horizon", "seeds", "ensemble_m", "smooth", "ensemble"):
         given = getattr(args, k, None)
         if k != "seeds" and given is not None and saved.get(k) is not None and given != saved[k]:
             raise DVKError(f"{src} holds --{k.replace('_', '-')} {saved[k]}, not {given}: leave the flag out "
@@ -4662,7 +4691,9 @@ def write_table(path: Path, results: dict, ceiling: dict) -> None:
                 f"{ordinal(results['rollouts'] // results['train_rollouts'])} of those yaws, more where an earlier run "
                 "did them"
                 if results.get("train_rollouts", results["rollouts"]) != results["rollouts"] else "") + "), "
-             f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}; in brackets the lifts over all "
+             f"horizon {results['horizon']} steps, mean ± std over seeds {results['seeds']}"
+             + (f" (seed {results['seeds'][0]}: ONE policy averaging seeds {results['ensemble']}, 05 --ensemble)"
+                if "ensemble" in results else "") + f"; in brackets the lifts over all "
              f"rollouts and their 95% Wilson interval (%). "
              f"Expert ceiling: the scripted expert's success over evenly spaced yaws (01_collect_demos.py --ceiling).",
              "", f"| Split | Object | {col} | Expert ceiling |", "|---|---|---|---|"]
@@ -4806,7 +4837,9 @@ def write_comparison(out: Path, bench: str, ceiling: dict) -> None:
                      + "".join(f" {paper_cell(bench, m, role, None)} |" for m in paper))
     lines += [""] + [f"- {method_label(m)}: preset {r['preset']}, {r['rollouts']} rollouts x seeds {r['seeds']}"
                      + (f" ({r['train_rollouts']} on a training object)" if "train_rollouts" in r else "")
-                     + f", horizon {r['horizon']}" + dtypes_note(r) for m, r in runs.items()]
+                     + f", horizon {r['horizon']}" + dtypes_note(r)
+                     + (f"; ONE policy averaging seeds {r['ensemble']} (05 --ensemble)" if "ensemble" in r else "")
+                     for m, r in runs.items()]
     notes = [x for m, r in runs.items() for x in incomplete_notes(r["objects"].values(), f"{method_label(m)}: ")]
     lines += [""] + notes if notes else []         # shards or interrupted runs still to finish
     if "dvk-mlp" in avgs and len(methods) > 1:        # the question: is a gap outside the intervals?

@@ -5,6 +5,10 @@ the seeds both ran, with Newcombe's interval (a gap is a lead only where it excl
     python tests/compare_arms.py results/comparison60_first0/inter_dvk-mlp.json results/comparison60_first0_wd0.1/inter_dvk-mlp.json
     python tests/compare_arms.py BASE.json ARM.json --seeds 3 4            # the seeds added later, alone
     python tests/compare_arms.py BASE.json+BASE_s34.json ARM.json+ARM_s34.json   # seeds 0-2 and 3-4 pooled
+    python tests/compare_arms.py BASE.json ENSEMBLE.json     # 05 --ensemble: the one policy against its members
+
+An arm run with 05 --ensemble (one policy averaging seeds, filed under the first) is compared with
+the base's rollouts of its member seeds pooled, over all its yaws and over the base's yaws alone.
 
 05 --merge compares methods within one results folder; the arms of one method (04 flags) live in
 folders of their own, hence this tool. A diagnosis tool, not a test.
@@ -20,21 +24,54 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import common as C  # noqa: E402
 
 
-def lifts(path: Path) -> dict:
+def results(path: Path) -> list[dict]:
+    return [C.load_json(Path(part), C.rerun_05(Path(part))) for part in str(path).split("+")]
+
+
+def lifts(path: Path, yaws: set | None = None) -> dict:
     """{seed: {object name: (lifts, rollouts)}} of a 05 results JSON, or of several joined by '+' (one
-    arm's seeds evaluated into separate folders, e.g. seeds 3-4 added later); a seed in two is an error."""
+    arm's seeds evaluated into separate folders, e.g. seeds 3-4 added later); a seed in two is an error.
+    yaws: only the rollouts at these yaws (deg, rounded to 1e-6)."""
     out = {}
-    for part in str(path).split("+"):
-        d = C.load_json(Path(part), C.rerun_05(Path(part)))
+    for d in results(path):
         mine = {}
         for e in d["objects"].values():
             for s, rs in e.get("seeds", {}).items():          # an object no seed rolled out has none
+                rs = [r for r in rs if yaws is None or round(r["yaw_deg"], 6) in yaws]
                 mine.setdefault(int(s), {})[e["name"]] = (sum(bool(r["success"]) for r in rs), len(rs))
         if set(mine) & set(out):
             raise C.DVKError(f"{path}: seed(s) {sorted(set(mine) & set(out))} in more than one of its files; "
                              f"join only files of disjoint seeds")
         out.update(mine)
     return out
+
+
+def yaws_of(path: Path) -> set:
+    return {round(r["yaw_deg"], 6) for d in results(path) for e in d["objects"].values()
+            for rs in e.get("seeds", {}).values() for r in rs}
+
+
+def gap_line(arm, base, arm_seeds, base_seeds, objects) -> str:
+    (k, n), (kb, nb) = total(arm, arm_seeds, objects), total(base, base_seeds, objects)
+    lo, hi = C.delta_interval(C.Rate(np.array([k / n]), k, n), C.Rate(np.array([kb / nb]), kb, nb))[1:]
+    per_object = ", ".join(f"{o} {'/'.join(map(str, total(arm, arm_seeds, [o])))} vs "
+                           f"{'/'.join(map(str, total(base, base_seeds, [o])))}" for o in objects)
+    return (f"{C.fmt_rate(k, n)} against {C.fmt_rate(kb, nb)}: {100 * (k / n - kb / nb):+.1f} [{lo:+.1f}, {hi:+.1f}]"
+            f"\n    per object, arm vs base: {per_object}")
+
+
+def compare_ensemble(path: Path, base_path: Path, members: list[int]) -> None:
+    """05 --ensemble's one policy (filed under its first seed) against the base's member seeds pooled."""
+    base, arm = lifts(base_path), lifts(path)
+    seeds = sorted(set(members))
+    if any(s not in base for s in seeds):
+        raise C.DVKError(f"{base_path} lacks member seed(s) {[s for s in seeds if s not in base]} of {path}'s "
+                         f"ensemble {members}: roll them out alone in the base (05 --seeds)")
+    objects = list(arm[members[0]])
+    print(f"{path}: ONE policy averaging seeds {members}, against those seeds alone in {base_path}")
+    print(f"  every yaw of each: " + gap_line(arm, base, [members[0]], seeds, objects))
+    at = lifts(path, yaws_of(base_path))
+    print(f"  the ensemble at the base's yaws only: " + gap_line(at, base, [members[0]], seeds, objects))
 
 
 def total(counts: dict, seeds, objects) -> tuple[int, int]:
@@ -50,6 +87,10 @@ def main():
     args = p.parse_args()
     base = lifts(args.base)
     for path in args.arms:
+        members = results(path)[0].get("ensemble")
+        if members and not results(args.base)[0].get("ensemble"):
+            compare_ensemble(path, args.base, members)
+            continue
         arm = lifts(path)
         seeds = sorted(set(arm) & set(base) & set(args.seeds or arm))
         if not seeds:

@@ -250,6 +250,56 @@ def test_low_pass_smooths_the_hand_per_rollout_and_spares_the_grip():
     env.close()
 
 
+def test_seed_ensemble_acts_as_its_members_mean_and_refuses_another_recipe():
+    """05 --ensemble: several seeds' policies as one, each step the mean of the members' actions
+    (chunks too, before the temporal ensembling); its record names every member; a member of
+    another recipe (another chunk size, other training objects) or an RNN head fails in one line."""
+    spec = dict(encoder="state", head="mlp", hidden=[8], state_dim=2, chunk=3)
+    members = []
+    for s in range(3):
+        torch.manual_seed(s)
+        members.append((C.BCPolicy(dict(spec, seed=s)).eval(),
+                        dict(encoder="state", train_objects=["a"], record=dict(digest=f"d{s}", epoch=10 * s))))
+    ens = C.SeedEnsemble(members)
+    obs, proprio = torch.randn(2, 2), torch.randn(2, 9)
+    each = torch.stack([m.act(obs, proprio)[0] for m, _ in members])                 # 3 x B x K x 4
+    got = ens.act(obs, proprio)[0]
+    assert got.shape == (2, 3, 4) and torch.allclose(got, (each[0] + each[1] + each[2]) / 3)
+    assert all((got - e).abs().max() > 1e-3 for e in each)                          # not any one member's
+    assert ens.meta["record"]["members"] == ["d0", "d1", "d2"] and ens.meta["record"]["epoch"] == [0, 10, 20]
+    assert ens.meta["record"]["digest"] not in ("d0", "d1", "d2") and C.SeedEnsemble(members[:2]).meta["record"]["digest"] != ens.meta["record"]["digest"]
+    other_chunk = (C.BCPolicy(dict(spec, chunk=5)).eval(), members[0][1])
+    with pytest.raises(C.DVKError, match="member 3 differs from the first in spec"):
+        C.SeedEnsemble(members + [other_chunk])
+    with pytest.raises(C.DVKError, match="differs from the first in train_objects"):
+        C.SeedEnsemble(members + [(members[0][0], dict(members[0][1], train_objects=["b"]))])
+    rnn = C.BCPolicy(dict(encoder="state", head="rnn", state_dim=2, rnn_hidden=8, rnn_layers=1, gmm_modes=2, seq_len=4))
+    with pytest.raises(C.DVKError, match="MLP heads"):
+        C.SeedEnsemble([(rnn, members[0][1])] * 2)
+
+
+def test_seed_ensemble_of_one_policy_rolls_out_as_that_policy():
+    """In the closed loop (LivePolicy, state input, no camera) an ensemble of two copies of one
+    policy executes exactly that policy's actions, step for step, at each yaw."""
+    torch.manual_seed(0)
+    model = C.BCPolicy(dict(encoder="state", head="mlp", hidden=[16], state_dim=4 + 1, chunk=2)).eval()
+    meta = dict(encoder="state", train_objects=[C.folder_name("Mug D")], record=dict(digest="x", epoch=1))
+    ens = C.SeedEnsemble([(model, meta), (model, meta)])
+    executed = []
+    for policy in (C.make_live_policy(model, meta), C.make_live_policy(ens, ens.meta)):
+        acts, act = [], policy.act
+        policy.act = lambda obs, slots: (lambda out: acts.append(out[0].copy()) or out)(act(obs, slots))
+        env = C.make_env("Mug D", render=False)
+        try:
+            rs = C.run_lockstep([env], policy, [0.0, 90.0], 25)
+        finally:
+            env.close()
+        assert all(r.error is None for r in rs)
+        executed.append(np.concatenate(acts))                                    # steps x 4
+    assert executed[0].shape == (50, 4) and np.abs(executed[0][:, :3]).max() > 0.01   # it moves the hand
+    assert np.array_equal(executed[0], executed[1])
+
+
 def test_dart_noise_moves_the_hand_repeatably_and_spares_the_closing_grip():
     """DART: the same seed perturbs the hand the same way, another seed otherwise; a closing grip is
     spared, unless --dart-turn is on and the expert is turning the object (its closed fingers hold nothing)."""

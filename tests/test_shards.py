@@ -303,6 +303,30 @@ def test_05_shards_merged_equal_the_unsharded_run(chain, tmp_path):
     assert (res / "inter_dvk-mlp.md").read_text() == (chain["results"] / "inter_dvk-mlp.md").read_text()
 
 
+def test_05_ensemble_of_a_seed_with_itself_rolls_out_as_the_seed(chain, tmp_path):
+    """05 --ensemble 0 0: the tiny DVK policy averaged with itself is that policy, so every rollout
+    equals the session's seed-0 run; the JSON and the table say it was one policy of seeds [0, 0],
+    --merge keeps that, and a contradicting --ensemble is a one-line error."""
+    res = tmp_path / "results"
+    res.mkdir()
+    shutil.copy(chain["results"] / "expert_ceiling.json", res)
+    args = ["--preset", "tiny", "--runs", chain["runs"], "--results", res]
+    run("05_evaluate.py", *args, "--ensemble", 0, 0)
+    want = json.loads((chain["results"] / "inter_dvk-mlp.json").read_text())
+    got = json.loads((res / "inter_dvk-mlp.json").read_text())
+    assert got["ensemble"] == [0, 0] and got["seeds"] == [0] and "ensemble" not in want
+    for key, e in want["objects"].items():
+        assert got["objects"][key].get("seeds") == e.get("seeds"), key
+        if "policies" in e:
+            rec = got["objects"][key]["policies"]["0"]
+            assert rec["members"] == [e["policies"]["0"]["digest"]] * 2 and rec["digest"] != rec["members"][0]
+    assert "ONE policy averaging seeds [0, 0]" in (res / "inter_dvk-mlp.md").read_text()
+    run("05_evaluate.py", "--preset", "tiny", "--results", res, "--merge")
+    assert json.loads((res / "inter_dvk-mlp.json").read_text())["ensemble"] == [0, 0]
+    r = run("05_evaluate.py", "--preset", "tiny", "--results", res, "--merge", "--ensemble", 0, 1, ok=False)
+    one_line_error(r, "holds --ensemble [0, 0], not [0, 1]")
+
+
 def test_merge_keeps_the_settings_the_results_were_run_with(tmp_path):
     """05 --merge with no flags merges under the JSON's R, R_train, horizon and seeds, not the
     preset's (under those it would find none of the rollouts and rewrite the table empty); without the
