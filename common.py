@@ -3617,14 +3617,14 @@ class SeedEnsemble:
             "matmul_dtype", "camera_image_size", "camera")
 
     def __init__(self, members: list[tuple["BCPolicy", dict]]):
-        (model0, meta0), specs = members[0], [m.spec for m, _ in members]
+        model0, meta0 = members[0]
         if model0.spec["head"] != "mlp":
             raise DVKError(f"--ensemble averages MLP heads; {model0.spec['head']} keeps a state per member")
-        for (m, meta), seed in zip(members, range(len(members))):
-            strip = lambda s: {k: v for k, v in s.items() if k not in ("seed", "weights")}
-            diff = [k for k in self.SAME if meta.get(k) != meta0.get(k)] + (["spec"] if strip(m.spec) != strip(specs[0]) else [])
+        recipe = lambda spec: {k: v for k, v in spec.items() if k not in ("seed", "weights")}   # noqa: E731
+        for i, (m, meta) in enumerate(members):
+            diff = [k for k in self.SAME if meta.get(k) != meta0.get(k)] + (["spec"] if recipe(m.spec) != recipe(model0.spec) else [])
             if diff:
-                raise DVKError(f"--ensemble: member {seed} differs from the first in {', '.join(diff)}; "
+                raise DVKError(f"--ensemble: member {i} differs from the first in {', '.join(diff)}; "
                                f"ensemble seeds of one recipe (one --runs folder)")
         self.models, self.spec, self.image_encoder = [m for m, _ in members], model0.spec, model0.image_encoder
         digests = [meta["record"]["digest"] for _, meta in members]
