@@ -67,11 +67,40 @@ def compare_ensemble(path: Path, base_path: Path, members: list[int]) -> None:
     if any(s not in base for s in seeds):
         raise C.DVKError(f"{base_path} lacks member seed(s) {[s for s in seeds if s not in base]} of {path}'s "
                          f"ensemble {members}: roll them out alone in the base (05 --seeds)")
+    digests = {s: r["digest"] for d in results(base_path) for e in d["objects"].values()
+               for s, r in e.get("policies", {}).items() if int(s) in seeds}
+    for d in results(path):
+        for e in d["objects"].values():
+            for i, dg in enumerate(e.get("policies", {}).get(str(members[0]), {}).get("members", [])):
+                if digests.get(str(members[i]), dg) != dg:
+                    raise C.DVKError(f"{base_path} rolled out seed {members[i]} as policy {digests[str(members[i])]}, "
+                                     f"but {path}'s member {i} is {dg}: compare an ensemble with its own members' runs")
     objects = list(arm[members[0]])
     print(f"{path}: ONE policy averaging seeds {members}, against those seeds alone in {base_path}")
     print(f"  every yaw of each: " + gap_line(arm, base, [members[0]], seeds, objects))
     at = lifts(path, yaws_of(base_path))
     print(f"  the ensemble at the base's yaws only: " + gap_line(at, base, [members[0]], seeds, objects))
+    alone, one = by_yaw(base_path, seeds), by_yaw(path, [members[0]])
+    for o in objects:                                 # per yaw: how many members lift alone -> the ensemble
+        hist = {}
+        for y, by_seed in alone.get(o, {}).items():
+            if y in one.get(o, {}):
+                h = hist.setdefault(sum(by_seed.values()), [0, 0])
+                h[0], h[1] = h[0] + 1, h[1] + one[o][y][members[0]]
+        print(f"    {o}, yaws where n of the {len(seeds)} members lift alone -> the ensemble's lifts there: "
+              + ", ".join(f"n={n}: {k}/{y}" for n, (y, k) in sorted(hist.items())))
+
+
+def by_yaw(path: Path, seeds) -> dict:
+    """{object name: {yaw: {seed: lifted (0/1)}}} of the given seeds' rollouts."""
+    out = {}
+    for d in results(path):
+        for e in d["objects"].values():
+            for s, rs in e.get("seeds", {}).items():
+                if int(s) in seeds:
+                    for r in rs:
+                        out.setdefault(e["name"], {}).setdefault(round(r["yaw_deg"], 6), {})[int(s)] = int(bool(r["success"]))
+    return out
 
 
 def total(counts: dict, seeds, objects) -> tuple[int, int]:
