@@ -760,6 +760,33 @@ def test_compare_arms_pairs_the_seeds_both_ran(tmp_path):
     assert "more than one of its files" in user_error("tests/compare_arms.py", base, f"{arm}+{arm}")
 
 
+def test_compare_arms_sets_an_ensemble_against_its_members(tmp_path):
+    """tests/compare_arms.py on a 05 --ensemble run (planted): the one policy (filed under seed 0, 4
+    yaws) against members 0 and 1 pooled (2 yaws each), over every yaw and at the members' yaws only;
+    per yaw, how many members lift alone against the ensemble's lift; a member whose digest is not
+    the base's policy for that seed is a one-line error."""
+    tool = diagnosis_tool("compare_arms")
+
+    def write(path, seeds, digests, **header):                     # seeds: {seed: {yaw: lifted}}
+        path.write_text(json.dumps(dict(header, objects={"inter/Mug": {
+            "name": "Mug D", "seeds": {str(s): [{"yaw_deg": y, "success": ok} for y, ok in by_yaw.items()]
+                                       for s, by_yaw in seeds.items()},
+            "policies": {str(s): d for s, d in digests.items()}}})))
+        return path
+
+    base = write(tmp_path / "base.json", {0: {0.0: True, 180.0: False}, 1: {0.0: False, 180.0: False}},
+                 {0: {"digest": "a"}, 1: {"digest": "b"}})
+    ens = write(tmp_path / "ens.json", {0: {0.0: True, 90.0: True, 180.0: True, 270.0: False}},
+                {0: {"digest": "ab", "members": ["a", "b"]}}, ensemble=[0, 1])
+    out = run("tests/compare_arms.py", base, ens).stdout
+    assert "ONE policy averaging seeds [0, 1]" in out and "3/4 = 75%" in out and "1/4 = 25%" in out, out
+    assert "at the base's yaws only: 2/2 = 100%" in out and "n=0: 1/1, n=1: 1/1" in out, out
+    other = write(tmp_path / "other.json", {0: {0.0: True, 90.0: True}}, {0: {"digest": "xy", "members": ["a", "c"]}},
+                  ensemble=[0, 1])
+    assert "member 1 is c" in user_error("tests/compare_arms.py", base, other)
+    assert tool.yaws_of(base) == {0.0, 180.0}
+
+
 def test_first_frames_rows_map_to_the_demo_frames():
     """A stage-02 file of each episode's first N frames (02 --first-frames): held_frames names its rows'
     demo frames, feature_rows finds them (a frame not held is a one-line error), and rows_to_frames
