@@ -17,6 +17,7 @@ the proprioception, the action and the object's pose.
     python 01_collect_demos.py --preset tiny --export-hdf5     # + demos/<folder>.hdf5, robomimic's layout
     python 01_collect_demos.py --ceiling --objects all         # every object under DVK_ASSETS (resumable)
     python 01_collect_demos.py --preset paper --shard 2/6      # the 2nd of the 6 objects (a rerun resumes per episode)
+    python 01_collect_demos.py --dagger runs/inter_state-mlp_s0/policy.pt --dagger-base demos --out demos_dagger
 
 Writes demos/<folder>.npz:
     images        uint8   T x H x W x 3   camera frames, upright
@@ -29,7 +30,8 @@ Writes demos/<folder>.npz:
     turn_deg      float   E               the turn the closed gripper gave the object first (0: none)
     steady_plan   bool    E               with --steady-plans: the episode is the plan swept for its yaw
     seed, image_size, camera, object, control_hz; steady_plans (the sweep's yaws, with --steady-plans)
-    source        str     E               "scripted" or "teleop" per episode (absent: all scripted)
+    source        str     E               "scripted", "teleop" or "dagger" per episode (absent: all scripted)
+    takeover_step int     E               with --dagger: the policy's steps before the expert took over (0: a demo)
 and demos/<folder>_contact.png, a contact sheet of demo frames. Until an object is finished, its
 episodes so far are in demos/<folder>.episodes/ (an interrupted run continues from them and writes
 the same bytes as an uninterrupted one: same seed and preset, same file). --ceiling writes
@@ -72,6 +74,14 @@ def parse_args():
                    help="one plan per state: sweep the expert's plans over YAWS even yaws (default "
                    f"{C.STEADY_YAWS}) first and try, per episode, the swept choice that changes plan least from yaw to "
                    "yaw (without: the rehearsal's first plan that lifts, which jumps between plans)")
+    p.add_argument("--dagger", type=Path, metavar="POLICY", help="DAgger: roll this trained policy.pt out at "
+                   "demo-like placements (a seed stream apart from the demos'); where it fails, the expert takes over at a "
+                   "step of its rollout and that part is recorded (common.dagger_takeover); written after --dagger-base's demos")
+    p.add_argument("--dagger-base", type=Path, metavar="DIR", help="with --dagger: the demos the policy was trained on "
+                   "(DIR/<folder>.npz); their first --dagger-base-demos episodes come first in the output (DAgger's aggregate)")
+    p.add_argument("--dagger-base-demos", type=int, help="with --dagger: how many of the base's demos per object (default all)")
+    p.add_argument("--dagger-rollouts", type=int, default=60, help="with --dagger: policy rollouts per object "
+                   "(each failed one gives at most one episode)")
     p.add_argument("--ceiling", action="store_true", help="measure the expert over evenly spaced yaws instead")
     p.add_argument("--ceiling-yaws", type=int, default=50, help="yaws in the ceiling sweep (paper: 50 rollouts)")
     p.add_argument("--results", type=Path, help="where --ceiling writes its JSON; default results/ (tiny: results/tiny/)")
@@ -89,7 +99,7 @@ def parse_args():
 
 def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, seed: int, bar, dart: float = 0.0,
                    noise: bool = True, parts: Path | None = None, budget=None, camera: str = C.DEFAULT_CAMERA,
-                   steady: int = 0, dart_turn: bool = False):
+                   steady: int = 0, dart_turn: bool = False, dagger=None):
     """Run expert episodes on one object until n_demos succeed; return arrays for the .npz.
     Each attempt is rehearsed with the camera off (the expert tries its ranked pinches until one
     lifts); only the pinch that lifted is replayed with the camera on and recorded. MuJoCo is
@@ -98,8 +108,12 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     collection continues where it stopped and writes the same file as an uninterrupted one.
     With `steady` (--steady-plans) the expert first sweeps its plans over that many yaws and then tries,
     per episode, the plan that changes least from yaw to yaw (common.ScriptedExpert.steady_plans).
-    Returns (None, None) when `budget` (--stop-after) ends the run first."""
-    rng = np.random.default_rng(seed)
+    With dagger = (a LivePolicy, its digest) (--dagger), each attempt is the policy's rollout, and where it fails the
+    expert's takeover from a step of it (common.dagger_takeover) is the episode, the policy's steps
+    replayed before it unrecorded. Returns (None, None) when `budget` (--stop-after) ends the run first."""
+    policy = dagger[0] if dagger else None
+    rng = np.random.default_rng(seed if policy is None else [seed, 1])      # DAgger: placements apart from the demos'
+
     env = C.make_env(name, image_size=image_size, render=True, seed=seed, camera=camera)
     expert = C.ScriptedExpert(env, rng, noise=noise, tries=3)
     ident = dict(seed=seed, image_size=image_size, dart=dart, noise=noise, camera=camera)
@@ -111,19 +125,28 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     env.action_noise, env.dart_turn = dart, dart_turn            # DART: the executed actions are perturbed
     if dart_turn:                                                # only then: the default ident stays as it was
         ident["dart_turn"] = True
+    if policy is not None:
+        ident["dagger"] = dagger[1]
     eps, state = C.load_episodes(parts, ident)                   # an interrupted run's episodes, in order
-    attempts, t0, replay_s = 0, time.time(), 0.0
+    attempts, t0, replay_s, policy_lifts = 0, time.time(), 0.0, 0
     if state:
         rng.bit_generator.state, attempts, replay_s = state["rng"], state["attempts"], state["replay_s"]
-        bar.update(len(eps))
+        policy_lifts = state.get("policy_lifts", 0)
+        bar.update(len(eps) if policy is None else attempts)   # --dagger: the bar counts rollouts
     while len(eps) < n_demos and attempts < max_attempts:
         attempts += 1
         yaw = float(rng.uniform(0, 2 * np.pi))                   # uniform over 360 deg
         xy = rng.uniform(-0.01, 0.01, 2)                         # small placement jitter (m)
         env.noise_seed = seed * 7919 + attempts                  # DART noise of this attempt (and its replay)
-        rehearsal = []
-        plan, _ = expert.plan(yaw, xy, rehearsal=rehearsal)      # camera off
+        rehearsal, takeover = [], 0
+        if policy is None:
+            plan, _ = expert.plan(yaw, xy, rehearsal=rehearsal)  # camera off
+        else:                                                    # DAgger: where the policy fails, the expert goes on
+            actions, lifted = C.policy_rollout(env, policy, yaw, xy)
+            policy_lifts += lifted
+            plan, takeover = (None, 0) if lifted else C.dagger_takeover(expert, actions, yaw, xy, rng, rehearsal)
         if plan is None:
+            bar.update(policy is not None)
             continue
         ep_img, ep_pro, ep_act, ep_pose = [], [], [], []
 
@@ -134,7 +157,7 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
             ep_pose.append(np.concatenate(env.object_pose()).astype(np.float32))   # xyz + quat wxyz
 
         t_replay = time.time()
-        lifted = expert.run(env.reset(), plan, live=record)
+        lifted = expert.run(expert.replay(env.reset(), actions[:takeover] if takeover else ()), plan, live=record)
         replay_s += time.time() - t_replay
         if not lifted or not np.array_equal(np.stack(ep_act), np.stack(rehearsal)):
             raise C.DVKError(f"the camera replay of a rehearsed {name!r} episode (yaw {np.degrees(yaw):.1f} deg) "
@@ -142,11 +165,11 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         eps.append(dict(images=np.stack(ep_img).astype(np.uint8), proprio=np.stack(ep_pro), actions=np.stack(ep_act),
                         object_pose=np.stack(ep_pose), yaw=yaw, xy=xy, grasp_point=plan.grasp.point,
                         grasp_level=plan.grasp.level, grasp_kind=plan.grasp.kind, turn_deg=np.degrees(plan.turn),
-                        steady_plan=plan.steady))
-        C.save_episode(parts, len(eps) - 1, eps[-1], dict(ident=ident, rng=rng.bit_generator.state,
-                                                         attempts=attempts, replay_s=replay_s))
+                        steady_plan=plan.steady, takeover_step=takeover))
+        C.save_episode(parts, len(eps) - 1, eps[-1], dict(ident=ident, rng=rng.bit_generator.state, attempts=attempts,
+                                                         replay_s=replay_s, policy_lifts=policy_lifts))
         bar.update(1)
-        bar.set_postfix(attempts=attempts, frames=sum(len(e["actions"]) for e in eps))
+        bar.set_postfix(attempts=attempts, episodes=len(eps), frames=sum(len(e["actions"]) for e in eps))
         if budget is not None and budget.spend() and len(eps) < n_demos:
             env.close()
             return None, None
@@ -157,12 +180,16 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
     kinds = {k: episodes["grasp_kind"].count(k) for k in C.GRASP_KINDS if k in episodes["grasp_kind"]}
     kinds["turned first"] = int(np.count_nonzero(episodes["turn_deg"]))
     steady_plan = np.array([bool(e.get("steady_plan", False)) for e in eps])
+    if policy is not None:
+        kinds["the policy lifted it itself"] = policy_lifts
     if steady:
         kinds["steady plan"] = int(steady_plan.sum())           # the rest: it failed there, the rehearsal's order lifted
     frames = sum(len(e["actions"]) for e in eps)
     stats = dict(attempts=attempts, successes=len(eps), frames=frames, seconds=seconds,
                  render_ms=1000 * render_s, step_ms=1000 * step_s, kinds=kinds,
                  replay_ms=1000 * replay_s / max(frames, 1))
+    if policy is not None and not eps:                           # the policy lifted at every placement
+        return {}, stats
     if stats["successes"] == 0:
         raise C.DVKError(f"the expert lifted {name!r} in none of {attempts} attempts; nothing was written")
     arrays = dict(
@@ -171,12 +198,14 @@ def collect_object(name: str, n_demos: int, image_size: int, max_attempts: int, 
         yaw=np.asarray(episodes["yaw"]), xy=np.asarray(episodes["xy"]),
         grasp_point=np.asarray(episodes["grasp_point"]), grasp_level=np.asarray(episodes["grasp_level"]),
         grasp_kind=np.asarray(episodes["grasp_kind"], dtype=np.str_), turn_deg=np.asarray(episodes["turn_deg"]),
-        source=np.full(len(eps), "scripted"), seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
+        source=np.full(len(eps), "scripted" if policy is None else "dagger"), seed=np.int64(seed), image_size=np.int64(image_size), object=np.str_(env.geometry.folder),
         control_hz=np.int64(C.CONTROL_HZ), dart=np.float64(dart), expert_noise=np.bool_(noise), camera=np.str_(json.dumps(C.camera_spec(camera))))
     if steady:                                                   # only then: the default layout stays as it was
         arrays.update(steady_plans=np.int64(steady), steady_plan=steady_plan)
     if dart_turn:
         arrays.update(dart_turn=np.bool_(True))
+    if policy is not None:
+        arrays.update(takeover_step=np.array([e["takeover_step"] for e in eps], np.int64))
     return arrays, stats
 
 
@@ -263,7 +292,11 @@ def main():
         return
     if args.dart_turn and not args.dart > 0:
         raise C.DVKError("--dart-turn widens DART's noise to the turn: give its std too, e.g. --dart 0.1 --dart-turn")
-    n_demos = args.demos or preset["demos"]
+    if args.dagger and (args.dagger_base is None or args.dart):
+        raise C.DVKError("--dagger rolls out its policy as trained (no --dart) and adds its takeovers to the demos "
+                         "it was trained on: pass --dagger-base DIR")
+    dagger = C.dagger_policy(args.dagger, folders) if args.dagger else None
+    n_demos = args.dagger_rollouts if dagger else args.demos or preset["demos"]
     image_size = args.image_size or preset["image_size"]
     C.seed_everything(args.seed)
     summary, budget = [], C.WorkBudget(args.stop_after)
@@ -274,13 +307,15 @@ def main():
             continue
         if args.force and parts.exists():
             shutil.rmtree(parts)
-        with C.progress(total=n_demos, desc=f"{C.display_name(folder)} demos") as bar:
-            arrays, stats = collect_object(name, n_demos, image_size, max(preset["max_attempts"], 4 * n_demos),
+        with C.progress(total=n_demos, desc=f"{C.display_name(folder)} {'rollouts' if dagger else 'demos'}") as bar:
+            arrays, stats = collect_object(name, n_demos, image_size, n_demos if dagger else max(preset["max_attempts"], 4 * n_demos),
                                            args.seed + 1000 * i, bar, args.dart, not args.no_expert_noise, parts, budget,
-                                           args.camera, args.steady_plans, args.dart_turn)
+                                           args.camera, args.steady_plans, args.dart_turn, dagger)
         if arrays is None:
             print(f"{C.display_name(folder)}: {C.STOPPED} (episodes so far in {parts})")
             break
+        if dagger:                       # DAgger's aggregate D u D_pi: the base's demos first, then the takeovers
+            arrays = C.dagger_aggregate(C.load_demos(args.dagger_base, name, args.preset), args.dagger_base_demos, arrays)
         C.save_npz_atomic(path, **arrays)
         shutil.rmtree(parts, ignore_errors=True)
         contact_sheet(arrays, out / f"{folder}_contact.png")

@@ -147,6 +147,9 @@ def build_dataset(names, args, refs, resize):
         if not 0 < n_demos < len(bounds):
             raise C.DVKError(f"--demos-per-object {n_demos}: {args.demos / folder} holds {len(bounds) - 1} demos")
         T = int(bounds[n_demos])                                                  # the first n_demos episodes
+        if args.first_frame and "dagger" in C.demo_sources(demo)[:n_demos]:      # 01 --dagger: no rest frame
+            raise C.DVKError(f"{args.demos / folder}: a DAgger episode starts where the expert took over, not at the "
+                             "scene's first frame, which --first-frame reads; train --first-frame on demos without --dagger")
         state, vit_dtype = C.bc_visual_state(name, demo, args, refs, resize, [C.folder_name(n) for n in names])
         obs.append(state[:T])                                                     # T x D (or T x S x S x 3)
         dtypes.add(vit_dtype or "bf16")

@@ -258,7 +258,7 @@ HDF5_ENV_NAME = "DVKGraspLift"   # env_args["env_name"] of our files; another na
 ROBOSUITE_ENV_TYPE = 1           # robomimic's EnvType.ROBOSUITE_TYPE
 PROPRIO_KEYS = (("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2))  # = proprio_from_obs
 FRAME_FIELDS = ("images", "proprio", "actions")      # T-long arrays of a demos npz
-SOURCES = ("scripted", "teleop")
+SOURCES = ("scripted", "teleop", "dagger")
 VALID_FRACTION = 0.1             # robomimic's split_train_val default (val_ratio)
 
 
@@ -509,8 +509,8 @@ def merge_demos(old: dict | None, new: dict) -> dict:
                        f"or another --out")
     old = {**old, "source": demo_sources(old)}
     E_old, E_new = len(old["episode_starts"]) - 1, len(new["episode_starts"]) - 1
-    merged = {k: v for k, v in old.items() if k not in _episode_fields(old)}   # file-level: from old
-    for k in FRAME_FIELDS:
+    merged = {k: v for k, v in old.items() if k not in _episode_fields(old) and k != "object_pose"}   # file-level: from old
+    for k in FRAME_FIELDS + (("object_pose",) if "object_pose" in old and "object_pose" in new else ()):
         merged[k] = np.concatenate([old[k], new[k]])
     merged["episode_starts"] = np.concatenate([old["episode_starts"], old["episode_starts"][-1] + new["episode_starts"][1:]])
     fields = _episode_fields(old) + [k for k in _episode_fields(new) if k not in old]
@@ -519,6 +519,28 @@ def merge_demos(old: dict | None, new: dict) -> dict:
         b = new[k] if k in new else _fill(old[k], E_new)
         merged[k] = np.concatenate([a, b.astype(a.dtype) if a.dtype.kind != "U" else b])
     return merged
+
+
+def first_episodes(demo: dict, n: int | None) -> dict:
+    """The first n episodes of a demos dict (all: n None); frame and per-episode fields cut alike."""
+    E = len(demo["episode_starts"]) - 1
+    n = E if n is None else n
+    if not 0 < n <= E:
+        raise DVKError(f"asked for the first {n} demos of {display_name(str(demo['object']))}, which has {E}")
+    T, fields = int(demo["episode_starts"][n]), _episode_fields(demo)
+    return {k: (v[:T] if k in FRAME_FIELDS + ("object_pose",) else v[:n] if k in fields
+                else v[:n + 1] if k == "episode_starts" else v) for k, v in demo.items()}
+
+
+def dagger_aggregate(base: dict, n: int | None, takeovers: dict) -> dict:
+    """01 --dagger's file: the base's first n demos (takeover_step 0), then the expert's takeovers of
+    the policy's failed rollouts (none: the base alone)."""
+    base = first_episodes(base, n)
+    if takeovers and (int(base["image_size"]) != int(takeovers["image_size"]) or str(base["camera"]) != str(takeovers["camera"])):
+        raise DVKError(f"the --dagger-base demos of {display_name(str(base['object']))} were recorded at "
+                       f"{int(base['image_size'])} px through another camera or size; pass their --image-size and --camera")
+    base = {**base, "source": demo_sources(base), "takeover_step": np.zeros(len(base["episode_starts"]) - 1, np.int64)}
+    return merge_demos(base, takeovers) if takeovers else base
 
 
 # --- teleoperation: a person drives the arm through robosuite's device classes ------------------
@@ -1522,15 +1544,28 @@ class ScriptedExpert:
             self._cache[k] = self.distinct(grasp_candidates(self.solid, yaw, self.res, levels))
         return self._cache[k]
 
-    def plan(self, yaw: float, xy=(0.0, 0.0), live=None, rehearsal: list | None = None) -> tuple[Plan | None, bool]:
+    def plan(self, yaw: float, xy=(0.0, 0.0), live=None, rehearsal: list | None = None,
+             prefix=()) -> tuple[Plan | None, bool]:
         """Try the best distinct grasps at (yaw, xy) until one lifts the object. Returns the plan
         (None if none lifted it) and whether it ran live: with live=callback the first try runs
         with the camera on and calls live(obs, action) at every step (a first try usually
         succeeds, so its frames need no replay); later tries are rehearsals with the camera off,
         after which the env is left ready to replay the plan with env.reset(). `rehearsal`, a list,
-        receives the actions of the episode that lifted (a replay must repeat them)."""
+        receives the actions of the episode that lifted (a replay must repeat them). `prefix`
+        (DAgger, 01 --dagger): the actions a policy took from the reset; every try first replays
+        them (MuJoCo is deterministic) and the expert takes over from the state they reach, its
+        plans ranked at the object's yaw there."""
         if live is not None and not self.env.use_camera_obs:
             raise DVKError("a live expert episode needs an environment made with render=True")
+        place = yaw                              # the reset's placement
+        if len(prefix):                          # where the policy left the object: rank the plans there
+            set_camera(self.env, False)
+            try:
+                self.env.set_next_placement(place, xy)
+                self.replay(self.env.reset(), prefix)
+            finally:
+                set_camera(self.env, True)
+            yaw = yaw_of(self.env.object_pose()[1])
         grasps = self.candidates(yaw)
         jitter = self.rng.uniform(-0.002, 0.002, 3) * [1, 1, 0.5] if self.noise else np.zeros(3)
         hover = 0.10 + (self.rng.uniform(0.0, 0.03) if self.noise else 0.0)
@@ -1553,8 +1588,9 @@ class ScriptedExpert:
             trace = []
             set_camera(self.env, on_camera)
             try:
-                self.env.set_next_placement(yaw, xy)
-                lifted = self.run(self.env.reset(), plan, live if on_camera else lambda obs, action: trace.append(action))
+                self.env.set_next_placement(place, xy)
+                lifted = self.run(self.replay(self.env.reset(), prefix), plan,
+                                  live if on_camera else lambda obs, action: trace.append(action))
             finally:                                # an error must not leave the camera off
                 set_camera(self.env, True)
             if lifted:
@@ -1592,6 +1628,12 @@ class ScriptedExpert:
         choice, changes = fewest_switches(lifts)
         self.steady = (menu, choice)
         return lifts, plan_switches(first_that_lifts(lifts)), changes
+
+    def replay(self, obs: dict, actions) -> dict:
+        """Step the env through recorded actions (a policy's, before the expert takes over); the last obs."""
+        for a in actions:
+            obs, _, _, _ = self.env.step(a)
+        return obs
 
     def run(self, obs: dict, plan: Plan, live=None) -> bool:
         """One episode from a freshly reset env; stops early once the lift has visibly failed."""
@@ -1701,6 +1743,60 @@ class ScriptedExpert:
         speed = float(np.interp(np.linalg.norm(goal - eef), [0.02, 0.08], [0.25, 0.6]))
         delta = np.clip((goal - eef) / 0.05 * 1.5, -speed, speed)  # OSC_POSITION: 1.0 = 5 cm
         return np.concatenate([delta, [grip]]).astype(np.float32)
+
+
+# DAgger (01 --dagger; Ross et al. 2011): the policy's own rollouts, taken over by the expert. BC's
+# closed loop drifts where no demo went (README "Behaviour cloning against the expert"), and DART's
+# noise around the expert's path did not reach those states; here a trained policy is rolled out
+# at a demo-like placement, and where it fails the expert takes over at a step of its rollout
+# (rehearsing its plans from the state the policy left, as ScriptedExpert.plan does from a reset).
+# The recorded episode is the expert's part alone: states the policy visits, labelled with the
+# expert's way on from there.
+
+def dagger_policy(path: Path, folders: list[str]) -> tuple["LivePolicy", str]:
+    """01 --dagger: (the trained policy in the loop, its weights' digest), trained on these objects."""
+    model, meta = load_policy(path, "python 04_train_bc.py --preset cpu --encoder state")
+    set_matmul_dtype(meta.get("matmul_dtype", MATMUL_DTYPE_DEFAULT))          # it acts as it was checked
+    unknown = [display_name(f) for f in folders if f not in meta.get("train_objects", [])]
+    if unknown:
+        raise DVKError(f"--dagger {path} was trained on {', '.join(map(display_name, meta.get('train_objects', [])))}, "
+                       f"not {', '.join(unknown)}; pass --objects among those")
+    return make_live_policy(model, meta), policy_digest(model.state_dict())
+
+
+def policy_rollout(env, policy, yaw: float, xy, horizon: int = HORIZON) -> tuple[np.ndarray, bool]:
+    """One rollout of a LivePolicy in env (slot 0) from the placement (yaw rad, xy): its executed
+    actions (T x 4) and whether it lifted the object. The camera is off for a privileged policy."""
+    set_camera(env, not policy.privileged)
+    try:
+        policy.reset(0, env, math.degrees(yaw))
+        env.set_next_placement(yaw, xy)
+        obs = env.reset()
+        policy.begin(0, env, obs)
+        actions = []
+        for _ in range(horizon):
+            a, _ = policy.act([obs], [0])                     # 1 x 4
+            actions.append(np.array(a[0], dtype=np.float32))
+            obs, _, _, _ = env.step(actions[-1])
+            if env._check_success():
+                return np.stack(actions), True
+    finally:
+        set_camera(env, True)
+    return np.stack(actions), False
+
+
+def dagger_takeover(expert: ScriptedExpert, actions: np.ndarray, yaw: float, xy, rng: np.random.Generator,
+                    rehearsal: list) -> tuple[Plan | None, int]:
+    """Where a failed rollout's `actions` went, the expert takes over: at a step t0 drawn uniformly
+    over the rollout (then at t0 // 2, ... while no plan lifts from there; never at 0, which is a
+    plain demo). Returns (the plan that lifted, t0), or (None, 0); `rehearsal` gets its actions."""
+    t0 = int(rng.integers(1, len(actions))) if len(actions) > 1 else 0
+    while t0 >= 1:
+        plan, _ = expert.plan(yaw, xy, rehearsal=rehearsal, prefix=actions[:t0])
+        if plan is not None:
+            return plan, t0
+        t0 //= 2
+    return None, 0
 
 
 def no_pinch_reason(geom: ObjectGeometry) -> str:

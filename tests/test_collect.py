@@ -68,6 +68,41 @@ def test_steady_plans_record_the_swept_choice(tmp_path):
         assert pose[starts[e + 1] - 1, 2] - pose[starts[e], 2] > C.LIFT_SUCCESS_M - 0.02
 
 
+def test_dagger_takes_over_where_the_policy_failed_after_the_base_demos(tiny_demos, tmp_path):
+    """01 --dagger: a barely trained state-mlp (tiny preset, no checks) is rolled out on Mug D; its
+    file holds the base's demos first, byte for byte, then one episode per failed rollout that the
+    expert took over: it starts in the state the policy's own steps reach (the policy rolled out
+    again for takeover_step steps at the episode's placement puts the hand exactly there) and lifts
+    the object. 04 --first-frame refuses such episodes (their first frame is not the scene at rest)."""
+    base, runs, out = tiny_demos[0], tmp_path / "runs", tmp_path / "dagger"
+    run_script("04_train_bc.py", "--preset", "tiny", "--encoder", "state", "--demos", base, "--runs", runs,
+               "--eval-rollouts", 0, "--epochs", 2)
+    policy_pt = runs / "inter_state-mlp_s0" / "policy.pt"
+    r = run_script("01_collect_demos.py", "--preset", "tiny", "--objects", "Mug D", "--dagger", policy_pt,
+                   "--dagger-base", base, "--dagger-rollouts", 2, "--out", out)
+    folder = C.folder_name("Mug D")
+    old, new = (C.load_npz(d / f"{folder}.npz", "01") for d in (base, out))
+    E, T = len(old["episode_starts"]) - 1, len(old["actions"])
+    for k in ("images", "proprio", "actions", "object_pose"):
+        assert np.array_equal(new[k][:T], old[k]), k
+    assert list(new["source"][:E]) == ["scripted"] * E and not new["takeover_step"][:E].any()
+    starts, taken = new["episode_starts"], np.flatnonzero(new["source"] == "dagger")
+    assert len(taken) == 2 and "the policy lifted it itself 0" in r.stdout      # 2 epochs lift nothing
+    model, meta = C.load_policy(policy_pt, "04")
+    env = C.make_env("Mug D", image_size=int(new["image_size"]), render=True)
+    try:
+        for e in taken:
+            t0, ep = int(new["takeover_step"][e]), slice(starts[e], starts[e + 1])
+            assert t0 >= 1
+            C.policy_rollout(env, C.make_live_policy(model, meta), float(new["yaw"][e]), new["xy"][e], horizon=t0)
+            assert np.allclose(env.sim.data.site_xpos[env.robots[0].eef_site_id["right"]], new["proprio"][starts[e], :3], atol=1e-6)
+            assert new["object_pose"][ep][-1, 2] - new["object_pose"][ep][:, 2].min() > C.LIFT_SUCCESS_M - 0.02
+    finally:
+        env.close()
+    user_error("04_train_bc.py", "--preset", "tiny", "--encoder", "cls", "--first-frame", "only", "--objects", "Mug D",
+               "--demos", out, "--runs", runs, "--eval-rollouts", 0)
+
+
 def test_existing_output_is_skipped_unless_forced(tiny_demos):
     out, _ = tiny_demos
     result = run_script("01_collect_demos.py", "--preset", "tiny", "--out", out)
