@@ -485,7 +485,7 @@ def export_hdf5(out_dir: Path, folders: list[str], target: str) -> list[Path]:
         demo = load_npz(src, f'python 01_collect_demos.py --objects "{display_name(folder)}" --out {out_dir}')
         save_hdf5(dst, demo)
         E = len(demo["episode_starts"]) - 1
-        print(f"wrote {dst}: {E} demos ({', '.join(f'{(demo_sources(demo) == s).sum()} {s}' for s in SOURCES)}), "
+        print(f"wrote {dst}: {E} demos ({', '.join(f'{(demo_sources(demo) == s).sum()} {s}' for s in SOURCES if s != 'dagger' or s in demo_sources(demo))}), "
               f"{int(demo['episode_starts'][-1])} frames, robomimic layout")
         written.append(dst)
     return written
