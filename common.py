@@ -3436,7 +3436,7 @@ def add_recipe_args(p) -> None:
     p.add_argument("--first-frame", nargs="?", const="beside", choices=FIRST_FRAME, help="the visual state of the "
                    "episode's first frame (the object seen before the arm comes near; it does not move until grasped): "
                    "beside the current frame's (the flag alone) or 'only' in its place (the ViT then runs once per "
-                   "rollout); for the frozen-ViT states (dvk, dvk_sub, cls, cls_gem)")
+                   "rollout); for the frozen-ViT states (dvk, dvk_sub, cls, cls_gem), and beside state-mlp's pose its first one")
     p.add_argument("--first-frame-jitter", type=int, default=1, help="with --first-frame, training only: each "
                    "row's first frame is drawn from its episode's first N frames (the object still, the keypoints' "
                    "flicker real; common.jittered_first_frames); default 1: frame 0")
@@ -3456,9 +3456,10 @@ def recipe_spec(args) -> tuple[dict, dict, dict]:
     """04's recipe flags (add_recipe_args), checked against its --encoder and --head before any data is
     read: (the policy spec's recipe entries, the first-frame jitter, the keypoint augmentation). The
     last two are training-only and also recorded in the spec (05 ignores them)."""
-    if args.first_frame and args.encoder not in VIT_STATES:
-        raise DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem), "
-                       f"not {args.encoder}'s; drop it")
+    # beside a privileged state: the object's pose at rest beside its current one (where a push began)
+    if args.first_frame and args.encoder not in VIT_STATES and not (args.first_frame == "beside" and args.encoder in PRIVILEGED_STATES):
+        raise DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem; beside "
+                       f"a privileged state, its first pose), not {args.encoder}'s {args.first_frame}; drop it")
     if args.history < 1 or args.chunk < 1:
         raise DVKError(f"--history and --chunk count steps: at least 1 (got {args.history}, {args.chunk})")
     if args.history > 1 and args.head != "mlp":

@@ -345,6 +345,48 @@ def test_state_mlp_trained_on_four_mug_demos_lifts_in_the_closed_loop(tmp_path):
     assert sum(r.success for r in rollouts) >= 1, [(r.yaw_deg, r.steps) for r in rollouts]
 
 
+def test_state_mlp_beside_its_first_pose_acts_live_as_on_its_offline_rows(tiny_demos, tmp_path):
+    """04 --encoder state --first-frame: each row is the object's pose beside its episode's first
+    pose (where a push began, which the pose during the push no longer shows). In the closed loop
+    the LivePolicy keeps the rollout's first pose: on Mug D, moved 5 cm by hand half way through, the
+    actions it executes equal the policy's on the offline rows built from the rollout's recorded
+    poses (object_state, with_first_frame), step for step; 'only' stays a one-line error."""
+    runs = tmp_path / "runs"
+    run("04_train_bc.py", "--preset", "tiny", "--encoder", "state", "--first-frame", "--demos", tiny_demos[0],
+        "--runs", runs, "--eval-rollouts", 0, "--epochs", 2)
+    model, meta = C.load_policy(runs / "inter_state-mlp_s0" / "policy.pt", "04")
+    assert meta["spec"]["first_frame"] == "beside" and meta["spec"]["state_dim"] == 2 * (4 + len(meta["train_objects"]))
+    env, policy = C.make_env("Mug D", render=False), C.make_live_policy(model, meta)
+    poses, proprio, executed = [], [], []
+    try:
+        policy.reset(0, env, 30.0)
+        env.set_next_placement(math.radians(30.0))
+        obs = env.reset()
+        for t in range(30):
+            if t == 15:                                                    # the object moves: its first pose stays
+                pos, quat = env.object_pose()
+                env.sim.data.set_joint_qpos(env.obj.joints[0], np.concatenate([pos + [0.05, 0, 0], quat]))
+                env.sim.forward()
+            poses.append(np.concatenate(env.object_pose()))
+            proprio.append(C.proprio_from_obs(obs))
+            a, _ = policy.act([obs], [0])
+            executed.append(a[0])
+            obs, *_ = env.step(a[0])
+    finally:
+        env.close()
+    X = C.object_state(np.stack(poses), C.folder_name("Mug D"), meta["train_objects"])           # T x D
+    D = X.shape[1]
+    X = C.with_first_frame(X, np.array([0, len(X)]))                                              # T x 2D
+    assert not torch.allclose(X[-1, :D], X[-1, D:]) and torch.equal(X[-1, D:], X[0, :D])
+    with torch.inference_mode():
+        offline = torch.cat([model.act(X[t:t + 1], torch.as_tensor(proprio[t])[None])[0] for t in range(len(X))]).clamp(-1, 1)
+        offline[:, 3] = offline[:, 3].round()
+    assert np.allclose(offline.numpy(), np.stack(executed), atol=1e-6)
+    line = user_error("04_train_bc.py", "--preset", "tiny", "--encoder", "state", "--first-frame", "only",
+                      "--demos", tiny_demos[0], "--runs", runs)
+    assert "--first-frame" in line and "only" in line
+
+
 def test_live_keypoints_equal_the_offline_keypoints_04_trained_on(chain):
     """04 computes K(I) offline from stage 02's saved keys (batches of 16); 05 computes it live from
     the frames. With stage 02's default dtype (recorded in the policy, used by the live ViT) they are
