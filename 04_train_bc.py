@@ -217,6 +217,8 @@ def train(args, budget):
     X, S, Y, starts, (camera_size, camera), vit_dtype = build_dataset(names, args, refs, resize)
     run_dir = C.ensure_writable_dir(args.runs / name)          # after the inputs are checked: no empty run folder
     Y = C.chunk_targets(Y, starts, args.chunk if args.head == "mlp" else 1)         # T x 4 or T x K x 4
+    if args.action_frame == "object":                     # each row's targets in its object's frame (X: sin, cos, ...)
+        Y = C.action_frame(Y, X[:, :2], to_object=True)
     S = C.with_history(S, starts, args.history, C.HISTORY_OF[args.history_of])     # T x (9 + (K-1) c)
     X_frames = X                                                                   # T x D: each frame's own
     if args.first_frame:                                                           # T x 2D, or T x D ('only')

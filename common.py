@@ -3194,6 +3194,21 @@ def chunk_targets(Y, starts, K: int) -> torch.Tensor:
     return Y[torch.minimum(idx, ends[:, None])]
 
 
+def action_frame(Y, sin_cos, to_object: bool) -> torch.Tensor:
+    """--action-frame object: the hand's motion (dx, dy) of B x 4 (or B x K x 4 chunk) actions rotated into
+    the frame of each row's object yaw (sin_cos B x 2: a privileged state's first columns), or back
+    (to_object False); dz and the grip stay. A chunk stays in the frame of the yaw it was predicted at.
+    A pinch's (or a push's) approach is then one motion at every yaw of the object, where in the
+    world's frame the MLP must learn the rotation from the demos' few yaws."""
+    s, c = sin_cos[:, 0], sin_cos[:, 1]                                             # B, B
+    if Y.dim() == 3:
+        s, c = s[:, None], c[:, None]
+    s = s if to_object else -s
+    out = Y.clone()
+    out[..., 0], out[..., 1] = c * Y[..., 0] + s * Y[..., 1], -s * Y[..., 0] + c * Y[..., 1]
+    return out
+
+
 HISTORY_OF = {"gripper": (7, 8), "proprio": tuple(range(PROPRIO_DIM))}   # proprio columns with a history
 
 
@@ -3427,6 +3442,9 @@ def add_recipe_args(p) -> None:
     plain MSE MLP."""
     p.add_argument("--grip", choices=["mse", "ce"], default="mse", help="grip output: mse (regressed, rounded to "
                    "-1/0/+1; the paper's MLP) or ce (a 3-way open/hold/close decision, cross-entropy)")
+    p.add_argument("--action-frame", choices=["world", "object"], default="world", help="the hand's motion (dx, dy) "
+                   "as the policy predicts it: in the world's frame (the paper's) or in the object's (a privileged state: "
+                   "04 rotates the targets by the object's yaw at each row, 05 rotates back by the yaw it reads live)")
     p.add_argument("--chunk", type=int, default=1, help="MLP: predict the next K actions (action chunks, "
                    "temporally ensembled in the loop); 1 = one action (the paper's)")
     p.add_argument("--history", type=int, default=1, help="MLP: also the change of --history-of over the last K - 1 "
@@ -3460,6 +3478,8 @@ def recipe_spec(args) -> tuple[dict, dict, dict]:
     if args.first_frame and args.encoder not in VIT_STATES and not (args.first_frame == "beside" and args.encoder in PRIVILEGED_STATES):
         raise DVKError(f"--first-frame uses the first frame's frozen-ViT state (dvk, dvk_sub, cls, cls_gem; beside "
                        f"a privileged state, its first pose), not {args.encoder}'s {args.first_frame}; drop it")
+    if args.action_frame == "object" and args.encoder not in PRIVILEGED_STATES:
+        raise DVKError(f"--action-frame object needs the object's yaw live, a privileged state (state, state_obj), not {args.encoder}'s")
     if args.history < 1 or args.chunk < 1:
         raise DVKError(f"--history and --chunk count steps: at least 1 (got {args.history}, {args.chunk})")
     if args.history > 1 and args.head != "mlp":
@@ -3468,6 +3488,7 @@ def recipe_spec(args) -> tuple[dict, dict, dict]:
     augment = keypoint_augmentation(args.encoder, args.head, args.keypoint_swap, args.keypoint_noise)
     spec = dict(grip=args.grip, chunk=args.chunk, history=args.history, history_of=args.history_of,
                 **({"first_frame": args.first_frame} if args.first_frame else {}), **jitter, **augment,
+                **({"action_frame": "object"} if args.action_frame == "object" else {}),
                 **visual_bottleneck(args.encoder, args.head, args.visual_bottleneck),
                 **std_floor(args.encoder, args.std_floor))
     return spec, jitter, augment
@@ -3590,6 +3611,7 @@ class LivePolicy:
         self.chunk, self.history = model.spec.get("chunk", 1), model.spec.get("history", 1)
         self.history_cols = list(history_columns(model.spec))
         self.first_frame = first_frame_mode(model.spec)           # None, 'beside' or 'only'
+        self.action_frame = model.spec.get("action_frame", "world")
         self.state, self.count, self.envs, self.chunks, self.past, self.first = {}, {}, {}, {}, {}, {}
 
     def reset(self, slot, env, yaw):
@@ -3671,6 +3693,8 @@ class LivePolicy:
                 a, _ = self.model.act(obs[j:j + 1], s[j:j + 1])                   # 1 x 4 or 1 x K x 4
             acts.append(a)
         a = torch.cat(acts)                                                       # B x 4 or B x K x 4
+        if self.action_frame == "object":                                         # back to the world's frame
+            a = action_frame(a, obs[:, :2], to_object=False)
         if a.dim() == 3:
             a = self.ensemble(a, slots)
         a = a.clamp(-1, 1)

@@ -387,6 +387,46 @@ def test_state_mlp_beside_its_first_pose_acts_live_as_on_its_offline_rows(tiny_d
     assert "--first-frame" in line and "only" in line
 
 
+def test_action_frame_object_trains_on_rotated_targets_and_rotates_back_live(tiny_demos, tmp_path):
+    """--action-frame object (stateobj-mlp): 04's targets are each row's hand motion turned into its
+    object's frame (a planted +x world motion of an object at yaw 90 deg reads -y), and in the closed
+    loop on Mug D at yaw 120 deg the LivePolicy executes the policy's output turned back by the yaw it
+    reads: its executed (dx, dy) is the offline output rotated by 120 deg, step for step, and not the
+    output itself. On an image encoder (no yaw to read) it is a one-line error."""
+    planted = C.action_frame(torch.tensor([[1.0, 0.0, 0.3, 1.0]]), torch.tensor([[1.0, 0.0]]), to_object=True)
+    assert torch.allclose(planted, torch.tensor([[0.0, -1.0, 0.3, 1.0]]), atol=1e-7)
+    runs = tmp_path / "runs"
+    run("04_train_bc.py", "--preset", "tiny", "--encoder", "state_obj", "--action-frame", "object", "--demos", tiny_demos[0],
+        "--runs", runs, "--eval-rollouts", 0, "--epochs", 2)
+    model, meta = C.load_policy(runs / "inter_stateobj-mlp_s0" / "policy.pt", "04")
+    assert meta["spec"]["action_frame"] == "object"
+    env, policy = C.make_env("Mug D", render=False), C.make_live_policy(model, meta)
+    rows, proprio, executed = [], [], []
+    try:
+        policy.reset(0, env, 120.0)
+        env.set_next_placement(math.radians(120.0))
+        obs = env.reset()
+        for _ in range(20):
+            rows.append(C.object_state(np.concatenate(env.object_pose()), C.folder_name("Mug D"), meta["train_objects"],
+                                       obs["robot0_eef_pos"])[0])
+            proprio.append(C.proprio_from_obs(obs))
+            a, _ = policy.act([obs], [0])
+            executed.append(a[0])
+            obs, *_ = env.step(a[0])
+    finally:
+        env.close()
+    X = torch.stack(rows)                                                                      # T x D
+    with torch.inference_mode():
+        raw = torch.cat([model.act(X[t:t + 1], torch.as_tensor(proprio[t])[None])[0] for t in range(len(X))])
+        world = C.action_frame(raw, X[:, :2], to_object=False).clamp(-1, 1)
+    executed = np.stack(executed)
+    assert np.allclose(world[:, :3].numpy(), executed[:, :3], atol=1e-6)
+    assert not np.allclose(raw[:, :2].clamp(-1, 1).numpy(), executed[:, :2], atol=1e-3)
+    assert abs(math.degrees(math.atan2(X[0, 0], X[0, 1])) - 120.0) < 1.0
+    assert "--action-frame" in user_error("04_train_bc.py", "--preset", "tiny", "--encoder", "scratch", "--action-frame", "object",
+                                          "--demos", tiny_demos[0], "--runs", runs)
+
+
 def test_live_keypoints_equal_the_offline_keypoints_04_trained_on(chain):
     """04 computes K(I) offline from stage 02's saved keys (batches of 16); 05 computes it live from
     the frames. With stage 02's default dtype (recorded in the policy, used by the live ViT) they are
