@@ -21,7 +21,8 @@ with Adam. One training loop serves every method = --encoder x --head (common.BC
               call, temporally ensembled in the loop) and --history K (the gripper joints' change
               over the last K - 1 steps: whether the fingers still close), --keypoint-swap P (DVK:
               a keypoint swapped for another frame's with probability P while training), --first-frame
-              [only] (the episode's first frame's visual state beside the current one's, or in its place); the defaults
+              [only] (the episode's first frame's visual state beside the current one's, or in its place),
+              --action-frame object (privileged states: the hand's motion in the object's frame); the defaults
               (--grip mse --chunk 1 --history 1) are the paper's MLP
 As in the paper (after robomimic) the policy is rolled out in the training environments every
 `eval_every` epochs and the checkpoint with the best success is kept (ties: the later one); the
