@@ -345,6 +345,38 @@ def test_state_mlp_trained_on_four_mug_demos_lifts_in_the_closed_loop(tmp_path):
     assert sum(r.success for r in rollouts) >= 1, [(r.yaw_deg, r.steps) for r in rollouts]
 
 
+def _roll_state_policy(model, meta, yaw_deg: float, steps: int, move_at: int | None = None):
+    """A privileged-state policy closed loop on Mug D for `steps` steps (the object moved 5 cm along x
+    by hand before step move_at): the states it read (object_state with the hand, T x (7 + n)), its
+    proprio (T x 9) and its executed actions (T x 4)."""
+    env, policy = C.make_env("Mug D", render=False), C.make_live_policy(model, meta)
+    rows, proprio, executed = [], [], []
+    try:
+        policy.reset(0, env, yaw_deg)
+        env.set_next_placement(math.radians(yaw_deg))
+        obs = env.reset()
+        for t in range(steps):
+            if t == move_at:
+                pos, quat = env.object_pose()
+                env.sim.data.set_joint_qpos(env.obj.joints[0], np.concatenate([pos + [0.05, 0, 0], quat]))
+                env.sim.forward()
+            rows.append(C.object_state(np.concatenate(env.object_pose()), C.folder_name("Mug D"), meta["train_objects"],
+                                       obs["robot0_eef_pos"])[0])
+            proprio.append(C.proprio_from_obs(obs))
+            a, _ = policy.act([obs], [0])
+            executed.append(a[0])
+            obs, *_ = env.step(a[0])
+    finally:
+        env.close()
+    return torch.stack(rows), torch.as_tensor(np.stack(proprio)), np.stack(executed)
+
+
+def _offline_actions(model, X, S) -> torch.Tensor:
+    """The policy's raw output on offline rows, one row at a time as the loop calls it: T x 4."""
+    with torch.inference_mode():
+        return torch.cat([model.act(X[t:t + 1], S[t:t + 1])[0] for t in range(len(X))])
+
+
 def test_state_mlp_beside_its_first_pose_acts_live_as_on_its_offline_rows(tiny_demos, tmp_path):
     """04 --encoder state --first-frame: each row is the object's pose beside its episode's first
     pose (where a push began, which the pose during the push no longer shows). In the closed loop
@@ -356,32 +388,14 @@ def test_state_mlp_beside_its_first_pose_acts_live_as_on_its_offline_rows(tiny_d
         "--runs", runs, "--eval-rollouts", 0, "--epochs", 2)
     model, meta = C.load_policy(runs / "inter_state-mlp_s0" / "policy.pt", "04")
     assert meta["spec"]["first_frame"] == "beside" and meta["spec"]["state_dim"] == 2 * (4 + len(meta["train_objects"]))
-    env, policy = C.make_env("Mug D", render=False), C.make_live_policy(model, meta)
-    poses, proprio, executed = [], [], []
-    try:
-        policy.reset(0, env, 30.0)
-        env.set_next_placement(math.radians(30.0))
-        obs = env.reset()
-        for t in range(30):
-            if t == 15:                                                    # the object moves: its first pose stays
-                pos, quat = env.object_pose()
-                env.sim.data.set_joint_qpos(env.obj.joints[0], np.concatenate([pos + [0.05, 0, 0], quat]))
-                env.sim.forward()
-            poses.append(np.concatenate(env.object_pose()))
-            proprio.append(C.proprio_from_obs(obs))
-            a, _ = policy.act([obs], [0])
-            executed.append(a[0])
-            obs, *_ = env.step(a[0])
-    finally:
-        env.close()
-    X = C.object_state(np.stack(poses), C.folder_name("Mug D"), meta["train_objects"])           # T x D
+    rows, S, executed = _roll_state_policy(model, meta, 30.0, 30, move_at=15)   # the object moves: its first pose stays
+    X = rows[:, :-3]                                                                              # T x D: no hand offset
     D = X.shape[1]
     X = C.with_first_frame(X, np.array([0, len(X)]))                                              # T x 2D
     assert not torch.allclose(X[-1, :D], X[-1, D:]) and torch.equal(X[-1, D:], X[0, :D])
-    with torch.inference_mode():
-        offline = torch.cat([model.act(X[t:t + 1], torch.as_tensor(proprio[t])[None])[0] for t in range(len(X))]).clamp(-1, 1)
-        offline[:, 3] = offline[:, 3].round()
-    assert np.allclose(offline.numpy(), np.stack(executed), atol=1e-6)
+    offline = _offline_actions(model, X, S).clamp(-1, 1)
+    offline[:, 3] = offline[:, 3].round()
+    assert np.allclose(offline.numpy(), executed, atol=1e-6)
     line = user_error("04_train_bc.py", "--preset", "tiny", "--encoder", "state", "--first-frame", "only",
                       "--demos", tiny_demos[0], "--runs", runs)
     assert "--first-frame" in line and "only" in line
@@ -400,26 +414,9 @@ def test_action_frame_object_trains_on_rotated_targets_and_rotates_back_live(tin
         "--runs", runs, "--eval-rollouts", 0, "--epochs", 2)
     model, meta = C.load_policy(runs / "inter_stateobj-mlp_s0" / "policy.pt", "04")
     assert meta["spec"]["action_frame"] == "object"
-    env, policy = C.make_env("Mug D", render=False), C.make_live_policy(model, meta)
-    rows, proprio, executed = [], [], []
-    try:
-        policy.reset(0, env, 120.0)
-        env.set_next_placement(math.radians(120.0))
-        obs = env.reset()
-        for _ in range(20):
-            rows.append(C.object_state(np.concatenate(env.object_pose()), C.folder_name("Mug D"), meta["train_objects"],
-                                       obs["robot0_eef_pos"])[0])
-            proprio.append(C.proprio_from_obs(obs))
-            a, _ = policy.act([obs], [0])
-            executed.append(a[0])
-            obs, *_ = env.step(a[0])
-    finally:
-        env.close()
-    X = torch.stack(rows)                                                                      # T x D
-    with torch.inference_mode():
-        raw = torch.cat([model.act(X[t:t + 1], torch.as_tensor(proprio[t])[None])[0] for t in range(len(X))])
-        world = C.action_frame(raw, X[:, :2], to_object=False).clamp(-1, 1)
-    executed = np.stack(executed)
+    X, S, executed = _roll_state_policy(model, meta, 120.0, 20)                                 # T x D
+    raw = _offline_actions(model, X, S)
+    world = C.action_frame(raw, X[:, :2], to_object=False).clamp(-1, 1)
     assert np.allclose(world[:, :3].numpy(), executed[:, :3], atol=1e-6)
     assert not np.allclose(raw[:, :2].clamp(-1, 1).numpy(), executed[:, :2], atol=1e-3)
     assert abs(math.degrees(math.atan2(X[0, 0], X[0, 1])) - 120.0) < 1.0
